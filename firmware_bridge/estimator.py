@@ -24,16 +24,13 @@ from enum import Enum
 import numpy as np
 from scipy.stats import chi2
 
+from firmware_bridge.errors import EstimatorConfigError, EstimatorError
 from firmware_bridge.mocap import Pose
 
 LOG = logging.getLogger(__name__)
 
 MEASURED_AXES = 3
 """The filter measures x, y, z: the innovation gate is chi-square with 3 degrees of freedom."""
-
-
-class EstimatorError(ValueError):
-    """Bad settings or input to the estimator (e.g. time going backwards, wrong shape)."""
 
 
 class FilterUpdate(Enum):
@@ -77,11 +74,11 @@ class KalmanSettings:
         for name in ("position_std_m", "accel_psd", "initial_velocity_std_mps"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
-                raise EstimatorError(f"{name} must be a positive number, got {value}")
+                raise EstimatorConfigError(f"{name} must be a positive number, got {value}")
         if not 0 < self.gate_probability < 1:
-            raise EstimatorError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
+            raise EstimatorConfigError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
         if self.max_rejections < 1:
-            raise EstimatorError(f"max_rejections must be >= 1, got {self.max_rejections}")
+            raise EstimatorConfigError(f"max_rejections must be >= 1, got {self.max_rejections}")
 
     @property
     def gate(self) -> float:
@@ -216,6 +213,10 @@ class PositionVelocityKalman:
         return StateEstimate(x=x, covariance=covariance, t=t, update=update, nis=nis)
 
 
+ACCEPTED_UPDATES = frozenset({FilterUpdate.INITIALIZED, FilterUpdate.UPDATED, FilterUpdate.RESET})
+"""Filter outcomes of a pose that passed the innovation gate (or re-initialized the filter)."""
+
+
 class MocapHealth(Enum):
     """State of the pose stream, worst first."""
 
@@ -243,7 +244,7 @@ class MonitorSettings:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.stale_after_s) and self.stale_after_s > 0):
-            raise EstimatorError(f"stale_after_s must be positive, got {self.stale_after_s}")
+            raise EstimatorConfigError(f"stale_after_s must be positive, got {self.stale_after_s}")
 
 
 @dataclass(frozen=True)
@@ -331,10 +332,11 @@ class PoseTracker:
         with self._lock:
             self._acceleration = a
 
-    def on_pose(self, pose: Pose) -> None:
+    def on_pose(self, pose: Pose) -> FilterUpdate:
         """Fuse one pose (timed by its source clock); use as a ``PoseSource`` callback.
 
-        A source clock that goes backwards (QTM restarted its measurement) restarts the filter.
+        Returns what the filter did with it (``accepted(update)`` tells whether the gate let it
+        in). A source clock that goes backwards (QTM restarted its measurement) restarts the filter.
         """
         with self._lock:
             if pose.source_time_s < self.filter.time_s:
@@ -349,6 +351,7 @@ class PoseTracker:
             )
             self._last_pose = pose
         self.monitor.observe(pose, estimate.update)
+        return estimate.update
 
     def snapshot(self, now: float) -> tuple[np.ndarray, MocapCheck]:
         """State (6,) extrapolated to local monotonic time ``now`` (s), and the health check.

@@ -5,32 +5,54 @@
 (:class:`~firmware_bridge.mocap.PoseSource` feeding a :class:`PoseRelay`), the controller
 (:class:`~flatmpc.controller.TubeController`), the safety monitor and the flight log.
 
-- Every control step (period ``ts``) waits for a fresh mocap frame, estimates ``x_k`` (6,),
-  computes the command and sends it at once: the latency from the frame's arrival to its setpoint
-  is one estimate, one solve and one packet. The link's stream holds the command in between.
-- Take-off and landing follow a minimum-jerk segment with the design's local law
-  ``v = v_ref + K (x - x_ref)`` (eq. 24 with ``x~* = 0``), scaled into ``V_c^in`` (eq. 7) so that
-  ``u = phi_psi(v)`` stays in ``U`` (eq. 3).
-- The safety monitor is checked every ``poll_s``; a STOP cuts the motors at once (stop setpoint),
-  a LAND lands with mocap, or open loop (level, thrust a little below hover, then at hover to
-  descend at a set speed for a bounded time) if the mocap is gone.
-- Ctrl-C / SIGTERM are turned into an operator stop by a handler that only records the request;
-  the loop acts on it within ``poll_s``.
-- Any exception (a bug, a broken link) leaves :meth:`Flight.run` through a ``finally`` that sends
-  the stop setpoint, and the link's context manager sends it again on exit.
+Threads, and why a stalled control step cannot become a flyaway:
 
-:func:`fly_in_simulation` flies the same code against the mock firmware and a fake QTM on
-loopback, through the real cflib and qtm-rt stacks.
+- The MPC step (``controller.step``, eqs. 22-23) runs on a worker thread. The main thread waits
+  for it in ``poll_s`` slices and keeps the safety monitor, the signals (Python runs signal
+  handlers on the main thread only) and the geofence working meanwhile. A step not done within
+  ``stall_after_ts * ts`` raises ``CONTROL_STALL`` and the main thread lands with the local law,
+  which needs no solver; ``max_overruns`` steps in a row over ``step_budget_ts * ts`` raise it too.
+- The link's streaming thread re-sends the held setpoint between steps, but only for
+  ``watchdog_after_ts * ts``: after that without a fresh command it flies an open-loop descent
+  on its own (level, a little under hover, for a bounded time) and stops the motors, whatever
+  the main thread does.
+- Log rows go to a writer thread through a bounded queue (:mod:`firmware_bridge.flightlog`); a
+  failing disk raises ``LOG_FAILURE`` and the flight lands.
+
+Every control step (period ``ts``) waits for a fresh mocap frame, estimates ``x_k`` (6,),
+computes the command and sends it at once. Take-off and landing follow a minimum-jerk segment
+with the design's local law ``v = v_ref + K (x - x_ref)`` (eq. 24 with ``x~* = 0``), scaled into
+``V_c^in`` (eq. 7) so that ``u = phi_psi(v)`` stays in ``U`` (eq. 3).
+
+The response to each event is :data:`firmware_bridge.safety.EVENT_ACTIONS`. LAND is a controlled
+descent from any height: with mocap a segment from where the drone is to just under the ground
+seen at take-off, lasting long enough to keep the descent under ``max_descent_mps``; the stop is
+sent once the touchdown is detected (height at the ground, vertical speed small, for
+``touchdown_hold_s``). Without mocap the stream flies the open-loop descent for the time computed
+from the last height seen, then stops. STOP cuts the motors at once. The first Ctrl-C / SIGTERM
+lands, a second one stops (the handler only counts; the loop acts within ``poll_s``).
+
+Every flight ends as cflib's sequences do: stop setpoint, notify-setpoint-stop, close (so a
+second flight in the same power cycle works); the pre-flight (with the checks of
+:mod:`firmware_bridge.preflight`) refuses a drone whose supervisor reports it locked or unable to
+fly, a thrust map that cannot fly the design, and an onboard estimate that disagrees with mocap.
+Any exception leaves :meth:`Flight.run` through a ``finally`` that stops the motors.
+
+:func:`firmware_bridge.sim.fly_in_simulation` flies the same code against the mock firmware and a
+fake QTM on loopback, through the real cflib and qtm-rt stacks.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import queue
 import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from enum import Enum
@@ -40,25 +62,27 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from firmware_bridge.estimator import MocapHealth, PoseTracker
+from firmware_bridge.errors import FlightError
+from firmware_bridge.estimator import ACCEPTED_UPDATES, MocapHealth, PoseTracker
 from firmware_bridge.flightlog import FlightLogWriter, StepRecord
 from firmware_bridge.mocap import QTM_DEFAULT_PORT, Pose, QualisysPoseSource
-from firmware_bridge.mock_qtm import MockQtmServer
-from firmware_bridge.mock_radio import MockCrazyflie, MockSettings
-from firmware_bridge.radio import CrazyflieLink, RadioConfig, RadioError
-from firmware_bridge.safety import SafetyAction, SafetyConfig, SafetyMonitor
+from firmware_bridge.preflight import Check, estimator_check, supervisor_check, thrust_checks
+from firmware_bridge.radio import CrazyflieLink, DescentPlan, RadioConfig, RadioError
+from firmware_bridge.safety import SafetyAction, SafetyConfig, SafetyMonitor, SafetyVerdict
 from firmware_bridge.wire import Setpoint
 from flatmpc.command import Command
-from flatmpc.controller import TubeController, check_compatible
-from flatmpc.errors import FlatmpcError
+from flatmpc.controller import TubeController, check_compatible, largest_step
+from flatmpc.errors import ConfigError, FlatmpcError
 from flatmpc.flatness import phi_psi
+from flatmpc.reference.smoothstep import MIN_JERK_PEAK_SPEED, smoothstep
+from flatmpc.tube import applied_tilde, in_tube, outside_w, realized_w, w_ratio
 
 logger = logging.getLogger(__name__)
 _T = TypeVar("_T")
 
 
-class FlightError(FlatmpcError, RuntimeError):
-    """A pre-flight check failed; nothing was flown."""
+TUBE_KEYS = ("tube_steps", "tube_violations", "w_max_ratio", "w_outside_fraction")
+"""The honest tube check's keys in :class:`FlightResult` and the log sidecar's ``summary``."""
 
 
 class FlightPhase(Enum):
@@ -80,56 +104,91 @@ class FlightConfig:
     Attributes:
         takeoff_s: duration of the take-off segment to the reference's start, s.
         settle_s: hover at the start before tracking, s.
-        land_s: duration of the landing segment, s.
-        touchdown_z: height at which the landing cuts the motors, m.
+        land_s: shortest landing segment, s (longer from higher up, see ``max_descent_mps``).
+        max_descent_mps: bound on the landing segment's descent speed, m/s.
+        land_sink_m: the landing segment ends this far under the ground seen at take-off, m, so
+            that it reaches the ground still descending slowly.
+        touchdown_dz_m, touchdown_vz_mps, touchdown_hold_s: touchdown = the landing reference
+            at or under the ground, the estimated height within ``touchdown_dz_m`` of the ground
+            and ``|vz|`` under ``touchdown_vz_mps``, all for ``touchdown_hold_s`` s; only then
+            the stop setpoint.
+        touchdown_timeout_s: after the landing segment, stop anyway after this long, s.
         min_vbat_preflight: battery voltage needed to take off, V.
         telemetry_timeout_s: wait for the first battery sample, s.
         telemetry_stale_s: no log sample from the drone for this long in flight is a radio
             error (a drone gone mute or out of range), s.
         frame_wait_s: at each step, wait this long for a fresh mocap frame, s.
-        poll_s: safety check period between steps, s.
+        poll_s: safety check period, s.
+        stall_after_ts: a control step not done after this many ``ts`` is a stall (under
+            ``watchdog_after_ts - 1``, so that the landing's first command beats the stream's
+            watchdog).
+        step_budget_ts: ``max_overruns`` steps in a row slower than this many ``ts`` are a
+            stall too (a solver too slow for the rate).
+        watchdog_after_ts: the stream flies its open-loop descent after this many ``ts``
+            without a fresh command.
         blind_descent_mps: descent speed of the open-loop landing, m/s.
         blind_accel: downward acceleration to reach that speed, m/s^2.
+        blind_drag_per_s: vertical linear drag assumed by the open-loop landing, 1/s: it holds
+            ``T = g - blind_drag_per_s * blind_descent_mps`` once at speed (a Crazyflie: about
+            0.5; to calibrate).
+        blind_extra_s: the open-loop landing runs this long past its computed arrival, s.
+        poses_before_reset: mocap poses forwarded to the drone before the Kalman reset.
+        estimator_timeout_s: wait this long for the drone's estimate to agree with mocap, s.
+        estimator_position_tol_m, estimator_yaw_tol_rad: the agreement required.
         safety: thresholds of the safety monitor.
     """
 
     takeoff_s: float = 3.0
     settle_s: float = 1.0
-    land_s: float = 3.0
-    touchdown_z: float = 0.05
+    land_s: float = 2.0
+    max_descent_mps: float = 0.5
+    land_sink_m: float = 0.07
+    touchdown_dz_m: float = 0.005
+    touchdown_vz_mps: float = 0.15
+    touchdown_hold_s: float = 0.2
+    touchdown_timeout_s: float = 2.0
     min_vbat_preflight: float = 3.7
     telemetry_timeout_s: float = 2.0
     telemetry_stale_s: float = 1.0
     frame_wait_s: float = 0.03
     poll_s: float = 0.01
+    stall_after_ts: float = 0.75
+    step_budget_ts: float = 0.5
+    watchdog_after_ts: float = 2.0
     blind_descent_mps: float = 0.3
     blind_accel: float = 1.0
+    blind_drag_per_s: float = 0.5
+    blind_extra_s: float = 1.0
+    poses_before_reset: int = 10
+    estimator_timeout_s: float = 3.0
+    estimator_position_tol_m: float = 0.05
+    estimator_yaw_tol_rad: float = 0.1
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
         for name in (
             "takeoff_s",
             "land_s",
+            "max_descent_mps",
+            "touchdown_vz_mps",
             "frame_wait_s",
             "poll_s",
+            "stall_after_ts",
+            "step_budget_ts",
+            "watchdog_after_ts",
             "blind_descent_mps",
             "blind_accel",
             "telemetry_timeout_s",
             "telemetry_stale_s",
+            "estimator_timeout_s",
         ):
             if not getattr(self, name) > 0:
-                raise ValueError(f"FlightConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.settle_s < 0:
-            raise ValueError("FlightConfig.settle_s must be >= 0")
-
-
-@dataclass(frozen=True)
-class Check:
-    """One pre-flight check and its outcome."""
-
-    name: str
-    ok: bool
-    detail: str
+                raise ConfigError(f"FlightConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("settle_s", "land_sink_m", "touchdown_dz_m", "touchdown_hold_s", "blind_drag_per_s"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"FlightConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.stall_after_ts >= self.watchdog_after_ts - 1.0:
+            raise ConfigError("FlightConfig.stall_after_ts must be under watchdog_after_ts - 1")
 
 
 @dataclass(frozen=True)
@@ -137,18 +196,36 @@ class FlightResult:
     """What a flight did.
 
     Attributes:
-        rms_m: RMS position error over the tracking steps (mocap vs ``x_ref``), m.
+        rms_norm_m: RMS of the 3-D position error ``||p - p_ref||`` over the tracking steps
+            (mocap vs ``x_ref``), m. (The simulator's ``rms_axis_mean_m`` is footnote 1's mean
+            over x, y, z of each axis's RMS instead.)
+        tube_steps: consecutive tracking steps ``k, k+1`` whose one-step tube was checked.
+        tube_violations: of those, the steps with ``x~_{k+1}`` outside ``x~*_{1|k} (+) Z``, the
+            states being the bridge's estimates (:func:`flatmpc.tube.in_tube`; a step without a
+            plan counts as one).
+        w_max_ratio: the largest ``|w_k,i| / w_max,i`` of the realized disturbance
+            ``w_k = x~_{k+1} - A_d x~_k - B_d v~_k`` over those steps (NaN without any).
+        w_outside_fraction: the share of those steps with ``w_k`` outside ``W`` (NaN without any).
         duration_s: wall time from take-off to motors off, s.
         steps: control steps logged (all phases).
         setpoints_sent, setpoint_rate_hz, setpoint_jitter_ms, setpoint_max_gap_ms: the stream.
         latency_ms_median, latency_ms_p99: mocap frame arrival -> setpoint sent, ms.
-        safety_events: every event as ``{"event", "action", "reason", "t"}``.
-        outcome: the final phase's name (``done`` or ``stopped``).
+        safety_events: every event as ``{"event", "action", "reason", "t_s"}`` (``t_s`` from
+            take-off).
+        outcome: ``done`` (flown and landed), ``landed`` (a safety landing) or ``stopped``
+            (motors cut in the air).
         checks: the pre-flight checks.
         log_path: the CSV log.
+        log_cut_short: why the CSV ends early, or None.
+        motor_stop: on the mock only, its true state when the motors stopped,
+            ``{"t_s", "z_m", "vz_mps", "cause"}`` (filled by :func:`firmware_bridge.sim.fly_in_simulation`).
     """
 
-    rms_m: float
+    rms_norm_m: float
+    tube_steps: int
+    tube_violations: int
+    w_max_ratio: float
+    w_outside_fraction: float
     duration_s: float
     steps: int
     setpoints_sent: int
@@ -161,10 +238,72 @@ class FlightResult:
     outcome: str
     checks: list[Check]
     log_path: str
+    log_cut_short: str | None = None
+    motor_stop: dict[str, float | str] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-serializable dict."""
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class FlightStatus:
+    """What a pilot sees while flying (:meth:`Flight.status`).
+
+    Attributes:
+        phase: the flight phase.
+        t_s: time since take-off, s (0 before).
+        error_m: distance from the mocap position to the reference, m (NaN outside tracking).
+        setpoint_rate_hz: setpoints sent over the last second, Hz.
+        vbat: battery voltage, V (NaN before the first sample).
+        last_event: the latest safety event and its action, or "".
+    """
+
+    phase: str
+    t_s: float
+    error_m: float
+    setpoint_rate_hz: float
+    vbat: float
+    last_event: str
+
+    def line(self) -> str:
+        """One line of text."""
+        err = "   -   " if not math.isfinite(self.error_m) else f"{100 * self.error_m:4.1f} cm"
+        vbat = "  -  " if not math.isfinite(self.vbat) else f"{self.vbat:.2f} V"
+        event = f"  {self.last_event}" if self.last_event else ""
+        return (
+            f"{self.phase:10s} {self.t_s:5.1f} s  err {err}  {self.setpoint_rate_hz:3.0f} Hz  {vbat}{event}"
+        )
+
+
+def open_loop_descent(
+    thrust_map_encode: Callable[[Command], Setpoint],
+    height_m: float,
+    g: float,
+    config: FlightConfig,
+    climb_mps: float = 0.0,
+) -> DescentPlan:
+    """The open-loop landing from ``height_m`` m above the ground, climbing at ``climb_mps`` m/s
+    (up positive; the last estimate, clipped to the speed limit): level, ``T = g -+ a`` until the
+    vertical speed is ``-blind_descent_mps`` (braking a climb first, and braking a fall faster
+    than that), then ``T = g - drag * speed`` (the speed held against linear drag) for the rest
+    of the height, the climb's overshoot included, plus ``blind_extra_s``; then motors off."""
+    v, a = config.blind_descent_mps, config.blind_accel
+    climb = float(np.clip(climb_mps, -config.safety.max_speed_mps, config.safety.max_speed_mps))
+    if not math.isfinite(climb):
+        climb = 0.0
+    sign = 1.0 if climb + v >= 0.0 else -1.0  # +1: accelerate down; -1: brake a fast fall
+    t_accel = abs(climb + v) / a
+    rest = max(height_m + sign * (climb**2 - v**2) / (2.0 * a), 0.0)  # height once at -v
+    t_total = t_accel + rest / v + config.blind_extra_s
+    down = thrust_map_encode(_level(g - sign * a, g))
+    hold = thrust_map_encode(_level(g - config.blind_drag_per_s * v, g))
+    return DescentPlan(((t_accel, down), (t_total, hold)))
+
+
+def _level(T: float, g: float) -> Command:
+    nan6, nan3 = np.full(6, np.nan), np.full(3, np.nan)
+    return Command(T=T, phi=0.0, theta=0.0, v=np.array([0.0, 0.0, T - g]), x_nominal=nan6, v_nominal=nan3)
 
 
 class PoseRelay:
@@ -172,20 +311,29 @@ class PoseRelay:
 
     Pass it as ``on_pose`` to a :class:`~firmware_bridge.mocap.PoseSource`; attach the link once
     connected. :meth:`wait_fresh` blocks until a frame newer than a given time arrived.
+    ``on_accepted(pose, speed_mps)`` is called for every pose the estimator's gate accepted.
     """
 
     def __init__(self, tracker: PoseTracker) -> None:
         self.tracker = tracker
         self.link: CrazyflieLink | None = None
+        self.on_accepted: Callable[[Pose, float], None] | None = None
+        self.forwarded = 0
+        """Poses sent to the drone so far."""
         self._cond = threading.Condition()
         self._latest: Pose | None = None
         self._last_visible: Pose | None = None
 
     def __call__(self, pose: Pose) -> None:
-        self.tracker.on_pose(pose)
+        update = self.tracker.on_pose(pose)
         link = self.link
         if link is not None and pose.visible:
             link.send_pose(pose.position, pose.quaternion)
+            self.forwarded += 1
+        callback = self.on_accepted
+        if callback is not None and pose.visible and update in ACCEPTED_UPDATES:
+            x, _ = self.tracker.snapshot(pose.receive_time_s)
+            callback(pose, float(np.linalg.norm(x[1::2])))
         with self._cond:  # last: the waiting control step runs as soon as this thread yields
             self._latest = pose
             if pose.visible:
@@ -226,18 +374,43 @@ class _Segment:
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(x_ref (6,), v_ref (3,))`` at ``t`` s from the start (held after the end)."""
-        s = min(max(t / self.duration, 0.0), 1.0)
+        u = t / self.duration
         d = self.p1 - self.p0
-        pos = self.p0 + d * (10 * s**3 - 15 * s**4 + 6 * s**5)
-        vel = d * (30 * s**2 - 60 * s**3 + 30 * s**4) / self.duration
-        acc = d * (60 * s - 180 * s**2 + 120 * s**3) / self.duration**2
+        pos = self.p0 + d * smoothstep(u)
+        vel = d * smoothstep(u, nu=1) / self.duration
+        acc = d * smoothstep(u, nu=2) / self.duration**2
         x = np.empty(6)
         x[0::2], x[1::2] = pos, vel
         return x, acc
 
 
+class _StepWorker:
+    """One daemon thread that runs the control steps, so a stalled step blocks only itself."""
+
+    def __init__(self) -> None:
+        self._jobs: queue.Queue[tuple[Callable[[], Command], Future[Command]]] = queue.Queue()
+        threading.Thread(target=self._run, name="control-step", daemon=True).start()
+
+    def _run(self) -> None:
+        while True:
+            job, future = self._jobs.get()
+            try:
+                future.set_result(job())
+            except BaseException as exc:  # handed to the waiting thread
+                future.set_exception(exc)
+
+    def submit(self, job: Callable[[], Command]) -> Future[Command]:
+        future: Future[Command] = Future()
+        self._jobs.put((job, future))
+        return future
+
+
 class Flight:
-    """One flight of ``controller.reference`` over ``link``, with poses from ``relay``."""
+    """One flight of ``controller.reference`` over ``link``, with poses from ``relay``.
+
+    ``clock`` (monotonic s) and ``sleep`` time the sequencer; they must match the clock of the
+    poses' ``receive_time_s`` and of the link (the defaults: ``time.monotonic``, ``time.sleep``).
+    """
 
     def __init__(
         self,
@@ -246,30 +419,54 @@ class Flight:
         controller: TubeController,
         log: FlightLogWriter,
         config: FlightConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
+        self._clock, self._sleep = clock, sleep  # a seam for tests: the sequencer's time
         self.link = link
         self.relay = relay
         self.controller = controller
         self.log = log
         self.config = config or FlightConfig()
-        self.monitor = SafetyMonitor(self.config.safety, t_start=time.monotonic())
+        self.monitor = SafetyMonitor(self.config.safety, t_start=self._clock())
         self.phase = FlightPhase.PREFLIGHT
         self.checks: list[Check] = []
-        self._stop_request: str | None = None
+        self.on_checks: Callable[[list[Check]], None] | None = None
+        """Called with the pre-flight checks as soon as they are done (before take-off)."""
+        self._requests = 0
+        self._request_name = ""
+        self._handling = SafetyAction.CONTINUE
+        self._events_logged = 0
         self._k = 0
-        self._t0 = time.monotonic()
+        self._t0 = self._clock()
+        self._t_end: float | None = None
         self._errors: list[float] = []
+        self._Z = controller.design.Z
+        self._tracked: tuple[int, np.ndarray, Command, np.ndarray] | None = None
+        self._w: list[np.ndarray] = []
+        self._in_tube: list[bool] = []
         self._latencies: list[float] = []
+        self._last_error = math.nan
+        self._ground: np.ndarray | None = None
         self._g = controller.design.config.model.g
+        self._ts = controller.design.ts
+        self._worker: _StepWorker | None = None
         relay.link = link
+        relay.on_accepted = self._on_accepted
+        log.on_failure = lambda reason: self.monitor.log_failed(self._clock(), reason)
+
+    def _on_accepted(self, pose: Pose, speed_mps: float) -> None:
+        """The mocap thread: every accepted pose goes to the monitor (geofence, mocap timeout)."""
+        self.monitor.observe_pose(pose.receive_time_s, pose.position, speed_mps)
 
     # --- checks -------------------------------------------------------------------------
     def preflight(self) -> list[Check]:
-        """Battery, body visible, inside the geofence, reference inside it, design compatible."""
+        """Battery, body visible, inside the geofence, reference inside it, design compatible,
+        thrust map, supervisor, then the estimator start (reset after poses flow, agreement)."""
         cfg, checks = self.config, []
-        deadline = time.monotonic() + cfg.telemetry_timeout_s
-        while self.link.telemetry is None and time.monotonic() < deadline:
-            time.sleep(0.01)
+        deadline = self._clock() + cfg.telemetry_timeout_s
+        while self.link.telemetry is None and self._clock() < deadline:
+            self._sleep(0.01)
         tel = self.link.telemetry
         checks.append(
             Check(
@@ -278,7 +475,7 @@ class Flight:
                 "no telemetry" if tel is None else f"{tel.vbat:.2f} V (need {cfg.min_vbat_preflight:.2f} V)",
             )
         )
-        pose = self.relay.wait_fresh(time.monotonic(), 0.5)
+        pose = self.relay.wait_fresh(self._clock(), 0.5)
         visible = pose is not None and pose.visible
         checks.append(Check("body visible", visible, "no frame" if pose is None else f"frame {pose.frame}"))
         inside = visible and pose is not None and cfg.safety.inside(pose.position)
@@ -291,6 +488,8 @@ class Flight:
                 else "at " + ", ".join(f"{p:.2f}" for p in pose.position) + " m",
             )
         )
+        if visible and pose is not None:
+            self._ground = pose.position.copy()
         ref_pos = self.controller.reference.positions
         ref_inside = all(cfg.safety.inside(p) for p in ref_pos)
         checks.append(
@@ -303,17 +502,29 @@ class Flight:
         try:
             check_compatible(self.controller.design, self.controller.reference)
             checks.append(
-                Check(
-                    "design and reference compatible",
-                    True,
-                    f"ts {self.controller.design.ts} s, V_c^ref inside the design's",
-                )
+                Check("design and reference compatible", True, f"ts {self._ts} s, V_c^ref inside V_c")
             )
         except FlatmpcError as exc:
             checks.append(Check("design and reference compatible", False, str(exc)))
+        checks.extend(thrust_checks(self.link.config.thrust_map, self.controller.design.config.model))
+        checks.append(supervisor_check(self.link, cfg.telemetry_timeout_s))
+        checks.append(
+            estimator_check(
+                self.link,
+                pose if visible else None,
+                lambda: self.relay.last_visible,
+                lambda: self.relay.forwarded,
+                cfg.poses_before_reset,
+                cfg.estimator_timeout_s,
+                cfg.estimator_position_tol_m,
+                cfg.estimator_yaw_tol_rad,
+            )
+        )
         for c in checks:
             logger.info("pre-flight %-32s %s  %s", c.name, "ok  " if c.ok else "FAIL", c.detail)
         self.checks = checks
+        if self.on_checks is not None:
+            self.on_checks(checks)
         return checks
 
     # --- one step -----------------------------------------------------------------------
@@ -327,39 +538,41 @@ class Flight:
         """``v = v_ref + K (x - x_ref)`` scaled into ``V_c^in`` (eq. 7), then ``phi_psi`` (eq. 4)."""
         design = self.controller.design
         v = v_ref + design.K @ (x - x_ref)
-        a = design.V_in.A @ v
-        if np.any(a > design.V_in.b):  # V_in contains 0 (hover): shrink v toward it
-            rows = a > 1e-12
-            v = max(0.0, min(1.0, float(np.min(design.V_in.b[rows] / a[rows])))) * v
+        v = largest_step(np.zeros(3), v, design.V_in) * v  # V_in contains 0 (hover): shrink v toward it
         T, phi, theta = phi_psi(v, psi, self._g)
         nan6, nan3 = np.full(6, np.nan), np.full(3, np.nan)
         return Command(T=float(T), phi=float(phi), theta=float(theta), v=v, x_nominal=nan6, v_nominal=nan3)
 
-    def _open_loop_command(self, T: float) -> Command:
-        nan6, nan3 = np.full(6, np.nan), np.full(3, np.nan)
-        return Command(
-            T=T, phi=0.0, theta=0.0, v=np.array([0.0, 0.0, T - self._g]), x_nominal=nan6, v_nominal=nan3
-        )
-
-    def _send(self, command: Command, pose: Pose | None, x: np.ndarray, x_ref: np.ndarray) -> Setpoint | None:
-        if self._stop_request is not None:  # a signal arrived during this step: stop, not send
-            self._observe()
-            return None
+    def _send(self, command: Command, pose: Pose | None, x: np.ndarray, x_ref: np.ndarray) -> None:
+        if self.monitor.verdict.action is SafetyAction.STOP:
+            return
         try:
             setpoint = self.link.set_command(command)
         except RadioError as exc:
-            self.monitor.observe_radio(time.monotonic(), str(exc))
-            return None
+            self.monitor.observe_radio(self._clock(), str(exc))
+            return
+        if setpoint is None:
+            return
         if pose is not None:
             self._latencies.append(self.link.last_sent_at - pose.receive_time_s)
         self.relay.tracker.set_acceleration(np.asarray(command.v))
-        verdict = self.monitor.verdict
+        self._write(command, setpoint, pose, x, x_ref, self.monitor.verdict)
+
+    def _write(
+        self,
+        command: Command,
+        setpoint: Setpoint | None,
+        pose: Pose | None,
+        x: np.ndarray,
+        x_ref: np.ndarray,
+        verdict: SafetyVerdict,
+    ) -> None:
         pose_row = np.append(pose.position, pose.euler[2]) if pose is not None else np.full(4, np.nan)
         tel = self.link.telemetry
         telemetry = np.append(tel.vbat, tel.attitude) if tel is not None else np.full(4, np.nan)
         self.log.write(
             StepRecord(
-                t=time.monotonic() - self._t0,
+                t=self._clock() - self._t0,
                 k=self._k,
                 phase=self.phase.value,
                 pose=pose_row,
@@ -373,130 +586,215 @@ class Flight:
             )
         )
         self._k += 1
-        return setpoint
+
+    def _log_new_events(self) -> None:
+        """One row for every event not logged yet (STOPs included: no step follows them)."""
+        events = list(self.monitor.events)
+        nan6 = np.full(6, np.nan)
+        while self._events_logged < len(events):
+            event = events[self._events_logged]
+            self._events_logged += 1
+            command = Command(T=math.nan, phi=math.nan, theta=math.nan, v=np.full(3, np.nan))
+            self._write(command, None, self.relay.latest, nan6, nan6, event)
 
     # --- safety -------------------------------------------------------------------------
     def _observe(self) -> SafetyAction:
-        now = time.monotonic()
-        pose = self.relay.latest
-        if pose is not None:
-            self.monitor.observe_pose(pose.receive_time_s, pose.position if pose.visible else None)
+        """Feed the monitor, act on a STOP at once, log new events; the latched action."""
+        now = self._clock()
         self.monitor.observe_radio(now, self.link.error)
         tel = self.link.telemetry
         if tel is not None:
             self.monitor.observe_battery(tel.t, tel.vbat)
             if now - tel.t > self.config.telemetry_stale_s:
                 self.monitor.observe_radio(now, f"no telemetry from the drone for {now - tel.t:.1f} s")
-        if self._stop_request is not None:
-            self.monitor.operator_stop(now, f"operator stop ({self._stop_request})")
+        if self.link.plan_reason == "watchdog":  # the stream's own watchdog took over
+            self.monitor.control_stalled(now, self.config.watchdog_after_ts * self._ts)
+        if self._requests:
+            self.monitor.operator_request(now, self._requests, f"operator ({self._request_name})")
         verdict = self.monitor.check(now)
         if verdict.action is SafetyAction.STOP and self.phase is not FlightPhase.STOPPED:
             self.link.stop_motors()
             self.phase = FlightPhase.STOPPED
             logger.error("STOP: %s", verdict.reason)
+        self._log_new_events()
         return verdict.action
 
-    def _wait_until(self, t: float) -> SafetyAction:
-        """Sleep until monotonic ``t`` in ``poll_s`` slices, checking safety; the last action."""
+    def _interrupted(self, action: SafetyAction) -> bool:
+        """True when ``action`` is more drastic than what the sequence already does."""
+        return action.value > self._handling.value
+
+    def _wait_until(self, t: float, future: Future[Command] | None = None) -> SafetyAction:
+        """Sleep until monotonic ``t`` (or ``future`` is done) in ``poll_s`` slices, checking
+        safety; returns early only for an action more drastic than the one being handled."""
         action = self._observe()
-        while action is SafetyAction.CONTINUE and time.monotonic() < t:
-            time.sleep(min(self.config.poll_s, max(0.0, t - time.monotonic())))
+        while not self._interrupted(action) and self._clock() < t:
+            if future is not None and future.done():
+                break
+            self._sleep(min(self.config.poll_s, max(0.0, t - self._clock())))
             action = self._observe()
         return action
 
     # --- phases -------------------------------------------------------------------------
+    def _height(self, z: float) -> float:
+        ground = 0.0 if self._ground is None else float(self._ground[2])
+        return z - ground
+
     def _fly_segment(self, segment: _Segment, phase: FlightPhase) -> SafetyAction:
+        """Fly ``segment`` with the local law; CONTINUE when done, else the interrupting action."""
         self.phase = phase
-        ts = self.controller.design.ts
-        start = time.monotonic()
-        steps = math.ceil(segment.duration / ts)
+        start = self._clock()
+        steps = math.ceil(segment.duration / self._ts)
         for i in range(steps + 1):
-            action = self._wait_until(start + i * ts)
-            if action is not SafetyAction.CONTINUE and phase is not FlightPhase.LAND:
+            action = self._wait_until(start + i * self._ts)
+            if self._interrupted(action):
                 return action
-            if action is SafetyAction.STOP:
-                return action
-            pose = self.relay.wait_fresh(time.monotonic() - 1e-3, self.config.frame_wait_s)
-            now = time.monotonic()
+            pose = self.relay.wait_fresh(self._clock() - 1e-3, self.config.frame_wait_s)
+            now = self._clock()
             x, psi, _ = self._state(now)
-            if phase is FlightPhase.LAND and (not np.all(np.isfinite(x)) or self._mocap_gone(now)):
-                return self._blind_land(pose)
+            if not np.all(np.isfinite(x)):
+                continue  # no estimate: the monitor's mocap timeout decides
             x_ref, v_ref = segment.at(now - start)
             self._send(self._local_command(x, psi, x_ref, v_ref), pose, x, x_ref)
-            if phase is FlightPhase.LAND and x[4] <= self.config.touchdown_z:
-                break
         return SafetyAction.CONTINUE
 
     def _mocap_gone(self, now: float) -> bool:
-        _, check = self.relay.tracker.snapshot(now)
-        return check.health is not MocapHealth.OK and (check.outage_s > self.config.safety.mocap_timeout_s)
+        x, check = self.relay.tracker.snapshot(now)
+        gone = check.health is not MocapHealth.OK and check.outage_s > self.config.safety.mocap_timeout_s
+        return gone or not np.all(np.isfinite(x))
 
     def _track(self) -> SafetyAction:
         self.phase = FlightPhase.TRACK
-        ts, reference = self.controller.design.ts, self.controller.reference
-        start = time.monotonic()
+        reference, cfg = self.controller.reference, self.config
+        self._worker = self._worker or _StepWorker()
+        start = self._clock()
         for k in range(len(reference) + 1):
-            action = self._wait_until(start + k * ts)
-            if action is not SafetyAction.CONTINUE:
+            action = self._wait_until(start + k * self._ts)
+            if self._interrupted(action):
                 return action
-            pose = self.relay.wait_fresh(time.monotonic() - 1e-3, self.config.frame_wait_s)
-            x, psi, _ = self._state(time.monotonic())
+            pose = self.relay.wait_fresh(self._clock() - 1e-3, cfg.frame_wait_s)
+            x, psi, _ = self._state(self._clock())
             if not np.all(np.isfinite(x)):
                 continue  # no estimate: the monitor's mocap timeout decides
-            command = self.controller.step(x, psi, k)
-            self.monitor.observe_solver(time.monotonic(), command.status)
-            x_ref, _ = self.controller.reference_at(k)
+            t_step = self._clock()
+            future = self._worker.submit(functools.partial(self.controller.step, x, psi, k))
+            action = self._wait_until(t_step + cfg.stall_after_ts * self._ts, future)
+            if not future.done():
+                if not self._interrupted(action):
+                    self.monitor.control_stalled(self._clock(), self._clock() - t_step)
+                    action = self._observe()
+                return action
+            command = future.result()
+            now = self._clock()
+            self.monitor.observe_step_time(now, now - t_step, cfg.step_budget_ts * self._ts)
+            self.monitor.observe_solver(now, command.status)
+            if self._interrupted(self._observe()):
+                return self.monitor.verdict.action
+            x_ref, v_ref = self.controller.reference_at(k)
+            self._check_tube(k, x - x_ref, command, v_ref)
             self._send(command, pose, x, x_ref)
             if pose is not None and pose.visible:
-                self._errors.append(float(np.linalg.norm(pose.position - x_ref[0::2])))
+                self._last_error = float(np.linalg.norm(pose.position - x_ref[0::2]))
+                self._errors.append(self._last_error)
         return SafetyAction.CONTINUE
 
+    def _check_tube(self, k: int, x_tilde: np.ndarray, command: Command, v_ref: np.ndarray) -> None:
+        """The honest one-step tube check and realized ``w`` of the step before ``k``, if it was ``k - 1``
+        (:mod:`flatmpc.tube`, the same functions as :func:`flatmpc.simulate.run_episode`)."""
+        if self._tracked is not None and self._tracked[0] == k - 1:
+            _, x_prev, previous, v_ref_prev = self._tracked
+            design = self.controller.design
+            self._w.append(realized_w(design, x_prev, applied_tilde(previous, v_ref_prev), x_tilde))
+            self._in_tube.append(in_tube(design, self._Z, previous, x_tilde))
+        self._tracked = (k, x_tilde, command, v_ref)
+
+    def tube_summary(self) -> tuple[int, int, float, float]:
+        """``(tube_steps, tube_violations, w_max_ratio, w_outside_fraction)`` so far (``TUBE_KEYS``)."""
+        ratio = w_ratio(np.array(self._w), self.controller.design.config.disturbance.w_max)
+        return (
+            len(self._in_tube),
+            len(self._in_tube) - sum(self._in_tube),
+            float(ratio.max()) if ratio.size else math.nan,
+            float(np.mean(outside_w(ratio))) if ratio.size else math.nan,
+        )
+
     def _land(self) -> None:
-        pose = self.relay.latest
-        now = time.monotonic()
-        x, _, _ = self._state(now)
-        if pose is None or not pose.visible or not np.all(np.isfinite(x)) or self._mocap_gone(now):
-            self._blind_land(pose)
-            return
-        p0 = x[0::2]
-        p1 = np.array([p0[0], p0[1], 0.0])
-        if self._fly_segment(_Segment(p0, p1, self.config.land_s), FlightPhase.LAND) is SafetyAction.STOP:
-            return
-        self.link.stop_motors()
-
-    def _blind_land(self, pose: Pose | None) -> SafetyAction:
-        """Open loop: level, ``T = g - a`` until ``blind_descent_mps``, then ``T = g``, then stop.
-
-        Needs no mocap; lasts a bounded time (from the last height seen, or the fence's top).
-        Returns STOP: the motors are off when it returns.
-        """
-        self.phase = FlightPhase.BLIND_LAND
+        """Controlled descent to the ground, stop after touchdown; open loop without mocap."""
+        self._handling = max(self._handling, SafetyAction.LAND, key=lambda a: a.value)
         cfg = self.config
-        seen = pose if pose is not None and pose.visible else self.relay.last_visible
-        z = float(seen.position[2]) if seen is not None else max(cfg.safety.fence_max[2], 0.0)
-        t_accel = cfg.blind_descent_mps / cfg.blind_accel
-        t_total = t_accel + max(z, 0.0) / cfg.blind_descent_mps + 0.5
-        logger.warning("open-loop landing from %.2f m for %.1f s", z, t_total)
-        start = time.monotonic()
-        nan6 = np.full(6, np.nan)
-        self._send(self._open_loop_command(self._g - cfg.blind_accel), None, nan6, nan6)
-        if self._wait_until(start + t_accel) is SafetyAction.STOP:
-            return SafetyAction.STOP
-        self._send(self._open_loop_command(self._g), None, nan6, nan6)
-        if self._wait_until(start + t_total) is SafetyAction.STOP:
-            return SafetyAction.STOP
+        now = self._clock()
+        x, _, _ = self._state(now)
+        if self.link.descending_open_loop or self._mocap_gone(now):
+            self._blind_land()
+            return
+        self.phase = FlightPhase.LAND
+        p0 = x[0::2]
+        ground_z = p0[2] - self._height(p0[2])
+        p1 = np.array([p0[0], p0[1], ground_z - cfg.land_sink_m])
+        duration = max(cfg.land_s, MIN_JERK_PEAK_SPEED * float(p0[2] - p1[2]) / cfg.max_descent_mps)
+        segment = _Segment(p0, p1, duration)
+        start = self._clock()
+        end = start + duration + cfg.touchdown_timeout_s
+        down_since: float | None = None
+        k = 0
+        while True:
+            action = self._wait_until(start + k * self._ts if down_since is None else now + cfg.poll_s)
+            if self._interrupted(action):
+                return
+            if self.link.descending_open_loop:
+                self._blind_land()
+                return
+            pose = self.relay.wait_fresh(self._clock() - 1e-3, cfg.frame_wait_s)
+            now = self._clock()
+            if self._mocap_gone(now):
+                self._blind_land()
+                return
+            x, psi, _ = self._state(now)
+            x_ref, v_ref = segment.at(now - start)
+            if now >= start + k * self._ts:
+                self._send(self._local_command(x, psi, x_ref, v_ref), pose, x, x_ref)
+                k = max(k, math.floor((now - start) / self._ts)) + 1  # floor may round under k
+            on_ground = (
+                x_ref[4] <= ground_z
+                and self._height(x[4]) <= cfg.touchdown_dz_m
+                and abs(x[5]) <= cfg.touchdown_vz_mps
+            )
+            down_since = (down_since or now) if on_ground else None
+            if down_since is not None and now - down_since >= cfg.touchdown_hold_s:
+                logger.info("touchdown at %.3f m, vz %.2f m/s: motors off", x[4], x[5])
+                break
+            if now > end:
+                logger.warning("no touchdown %.1f s after the landing: motors off", cfg.touchdown_timeout_s)
+                break
         self.link.stop_motors()
-        return SafetyAction.STOP
+
+    def _blind_land(self) -> None:
+        """Open loop, flown by the stream (:func:`open_loop_descent` from the last height seen);
+        the stream stops the motors when it has run its full time."""
+        self.phase = FlightPhase.BLIND_LAND
+        if not self.link.descending_open_loop:
+            self.link.descend_open_loop(self._fallback_plan())
+        while not self.link.plan_done.is_set() and self.link.streaming:
+            if self._interrupted(self._wait_until(self._clock() + 0.05)):
+                return
+
+    def _fallback_plan(self) -> DescentPlan:
+        """The open-loop descent from the last height seen (or the fence's top); any thread."""
+        seen = self.relay.last_visible
+        fence_top = self.config.safety.fence_max[2]
+        height = self._height(float(seen.position[2])) if seen is not None else self._height(fence_top)
+        climb = float(self.relay.tracker.snapshot(seen.receive_time_s)[0][5]) if seen is not None else 0.0
+        logger.warning("open-loop landing from %.2f m, climbing at %.2f m/s", height, climb)
+        return open_loop_descent(self.link.encode, max(height, 0.0), self._g, self.config, climb)
 
     @contextmanager
     def _signals(self) -> Iterator[None]:
-        """SIGINT/SIGTERM -> an operator stop request (handlers only install on the main thread)."""
+        """SIGINT/SIGTERM -> counted operator requests (handlers only install on the main thread)."""
         if threading.current_thread() is not threading.main_thread():
             yield
             return
 
         def handler(signum: int, frame: FrameType | None) -> None:
-            self._stop_request = signal.Signals(signum).name
+            self.request_stop(signal.Signals(signum).name)
 
         previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -506,8 +804,24 @@ class Flight:
                 signal.signal(sig, old)
 
     def request_stop(self, reason: str = "stop requested") -> None:
-        """Ask the flight to stop the motors (thread-safe; acted on within ``poll_s``)."""
-        self._stop_request = reason
+        """An operator request (thread-safe; acted on within ``poll_s``): the first lands, the
+        second stops the motors."""
+        self._request_name = reason
+        self._requests += 1
+
+    def status(self) -> FlightStatus:
+        """What is happening now (any thread)."""
+        events = self.monitor.events
+        last = f"{events[-1].event.value}: {events[-1].action.name}" if events else ""
+        tel = self.link.telemetry
+        return FlightStatus(
+            phase=self.phase.value,
+            t_s=(self._t_end or self._clock()) - self._t0 if self.phase is not FlightPhase.PREFLIGHT else 0.0,
+            error_m=self._last_error if self.phase is FlightPhase.TRACK else math.nan,
+            setpoint_rate_hz=self.link.recent_rate_hz(),
+            vbat=tel.vbat if tel is not None else math.nan,
+            last_event=last,
+        )
 
     def run(self) -> FlightResult:
         """Checks, then fly; always ends with the motors off. Raises FlightError on a failed check."""
@@ -518,17 +832,20 @@ class Flight:
             raise FlightError(
                 "pre-flight checks failed: " + "; ".join(f"{c.name} ({c.detail})" for c in failed)
             )
-        self._t0 = time.monotonic()
+        self._t0 = self._clock()
         self.monitor = SafetyMonitor(self.config.safety, t_start=self._t0)
+        self.link.set_watchdog(self.config.watchdog_after_ts * self._ts, self._fallback_plan)
         with self._signals():
             try:
                 self._sequence()
             finally:
                 self.link.stop_motors()
-        return self._result(checks, time.monotonic() - self._t0)
+                self._observe()
+                self._t_end = self._clock()
+        return self._result(checks, self._clock() - self._t0)
 
     def _sequence(self) -> None:
-        x, _, _ = self._state(time.monotonic())
+        x, _, _ = self._state(self._clock())
         start = self.controller.reference.x_ref[0][0::2]
         action = self._fly_segment(_Segment(x[0::2], start, self.config.takeoff_s), FlightPhase.TAKEOFF)
         if action is SafetyAction.CONTINUE:
@@ -542,12 +859,21 @@ class Flight:
         if self.phase is not FlightPhase.STOPPED:
             self.phase = FlightPhase.DONE
 
+    def _outcome(self) -> str:
+        action = max((e.action.value for e in self.monitor.events), default=0)
+        return {0: "done", 1: "landed", 2: "stopped"}[action]
+
     def _result(self, checks: list[Check], duration: float) -> FlightResult:
         stats = self.link.stats()
         lat = np.array(self._latencies) * 1e3
         errors = np.array(self._errors)
+        tube_steps, tube_violations, w_max_ratio, w_outside_fraction = self.tube_summary()
         return FlightResult(
-            rms_m=float(np.sqrt(np.mean(errors**2))) if errors.size else math.nan,
+            rms_norm_m=float(np.sqrt(np.mean(errors**2))) if errors.size else math.nan,
+            tube_steps=tube_steps,
+            tube_violations=tube_violations,
+            w_max_ratio=w_max_ratio,
+            w_outside_fraction=w_outside_fraction,
             duration_s=duration,
             steps=self._k,
             setpoints_sent=stats.sent,
@@ -556,22 +882,27 @@ class Flight:
             setpoint_max_gap_ms=stats.max_gap_ms,
             latency_ms_median=float(np.median(lat)) if lat.size else math.nan,
             latency_ms_p99=float(np.percentile(lat, 99)) if lat.size else math.nan,
-            safety_events=[
-                {
-                    "event": e.event.value,
-                    "action": e.action.name,
-                    "reason": e.reason,
-                    "t": None if e.t is None else e.t - self._t0,
-                }
-                for e in self.monitor.events
-            ],
-            outcome=self.phase.value,
+            safety_events=self.events_json(),
+            outcome=self._outcome(),
             checks=checks,
             log_path=str(self.log.csv_path),
+            log_cut_short=self.log.failure,
         )
 
+    def events_json(self) -> list[dict[str, Any]]:
+        """Every safety event as ``{"event", "action", "reason", "t_s"}``, ``t_s`` from take-off."""
+        return [
+            {
+                "event": e.event.value,
+                "action": e.action.name,
+                "reason": e.reason,
+                "t_s": None if e.t is None else e.t - self._t0,
+            }
+            for e in self.monitor.events
+        ]
 
-def _session(
+
+def flight_session(
     controller: TubeController,
     uri: str,
     open_source: Callable[[PoseRelay], Any],
@@ -605,10 +936,18 @@ def _session(
         try:
             return action(flight)
         finally:
-            log.close({"outcome": flight.phase.value, "checks": [asdict(c) for c in flight.checks]})
+            log.close(
+                {
+                    "outcome": "preflight" if flight.phase is FlightPhase.PREFLIGHT else flight._outcome(),
+                    "phase": flight.phase.value,
+                    "checks": [asdict(c) for c in flight.checks],
+                    "safety_events": flight.events_json(),
+                    **dict(zip(TUBE_KEYS, flight.tube_summary(), strict=True)),
+                }
+            )
 
 
-def _qualisys(host: str, body: str, port: int, rate_hz: float) -> Callable[[PoseRelay], Any]:
+def qualisys_source(host: str, body: str, port: int, rate_hz: float) -> Callable[[PoseRelay], Any]:
     def open_source(relay: PoseRelay) -> QualisysPoseSource:
         return QualisysPoseSource(host, body, port=port, rate_hz=rate_hz, on_pose=relay)
 
@@ -628,10 +967,10 @@ def _hardware_session(
     action: Callable[[Flight], _T],
     **sidecar: Any,
 ) -> _T:
-    """:func:`_session` against a real drone at ``uri`` and the QTM at ``qtm_host``."""
-    source = _qualisys(qtm_host, body, qtm_port, qtm_rate_hz)
+    """:func:`flight_session` against a real drone at ``uri`` and the QTM at ``qtm_host``."""
+    source = qualisys_source(qtm_host, body, qtm_port, qtm_rate_hz)
     meta = {"uris": {"radio": uri, "qtm": f"{qtm_host}:{qtm_port}"}, "body": body, "simulated": False}
-    return _session(controller, uri, source, log_dir, config, radio, meta | sidecar, action)
+    return flight_session(controller, uri, source, log_dir, config, radio, meta | sidecar, action)
 
 
 def check_hardware(
@@ -673,56 +1012,16 @@ def fly_hardware(
     *,
     qtm_port: int = QTM_DEFAULT_PORT,
     qtm_rate_hz: float = 100.0,
+    on_ready: Callable[[Flight], None] | None = None,
 ) -> FlightResult:
-    """Fly a real Crazyflie at ``uri`` with poses of ``body`` from the QTM at ``qtm_host``."""
+    """Fly a real Crazyflie at ``uri`` with poses of ``body`` from the QTM at ``qtm_host``;
+    ``on_ready(flight)`` runs just before (e.g. to show the checks and a status line)."""
+
+    def fly(flight: Flight) -> FlightResult:
+        if on_ready is not None:
+            on_ready(flight)
+        return flight.run()
+
     return _hardware_session(
-        controller, uri, qtm_host, body, log_dir, config, radio, qtm_port, qtm_rate_hz, Flight.run
+        controller, uri, qtm_host, body, log_dir, config, radio, qtm_port, qtm_rate_hz, fly
     )
-
-
-def fly_in_simulation(
-    controller: TubeController,
-    log_dir: str | Path,
-    config: FlightConfig | None = None,
-    *,
-    qtm_rate_hz: float = 100.0,
-    tau: float = 0.03,
-    on_ready: Callable[[Flight, MockCrazyflie, MockQtmServer], None] | None = None,
-) -> FlightResult:
-    """Fly ``controller`` against the mock firmware and a fake QTM on loopback.
-
-    The mock's plant (eq. 18 with attitude time constant ``tau``) starts on the ground below the
-    reference's start; the fake QTM streams its pose, the real qtm-rt client reads it, and the
-    setpoints go through cflib's real UDP driver. ``on_ready(flight, mock, qtm)`` runs just
-    before the flight starts (tests use it to inject faults).
-    """
-    start = controller.reference.x_ref[0]
-    x0 = (float(start[0]), 0.0, float(start[2]), 0.0, 0.0, 0.0)
-    with MockCrazyflie(MockSettings(x0=x0, tau=tau)) as mock:
-
-        def body() -> tuple[np.ndarray, np.ndarray]:
-            s = mock.state()
-            return s.x[0::2].copy(), s.attitude.copy()
-
-        with MockQtmServer({"cf": body}, camera_rate_hz=qtm_rate_hz) as qtm:
-
-            def fly(flight: Flight) -> FlightResult:
-                if on_ready is not None:
-                    on_ready(flight, mock, qtm)
-                return flight.run()
-
-            return _session(
-                controller,
-                mock.uri,
-                _qualisys("127.0.0.1", "cf", qtm.port, qtm_rate_hz),
-                log_dir,
-                config,
-                RadioConfig(connect_timeout_s=5.0),
-                {
-                    "uris": {"radio": mock.uri, "qtm": f"127.0.0.1:{qtm.port}"},
-                    "body": "cf",
-                    "simulated": True,
-                    "mock_tau_s": tau,
-                },
-                fly,
-            )

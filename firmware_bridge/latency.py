@@ -20,12 +20,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from firmware_bridge.errors import LatencyError
 from firmware_bridge.mocap import Pose, PoseComponent, QualisysPoseSource
-from firmware_bridge.mock_qtm import MockQtmServer
-
-
-class LatencyError(ValueError):
-    """Bad arguments, or too few samples to compute a statistic."""
+from firmware_bridge.sim.mock_qtm import MockQtmServer
 
 
 @dataclass(frozen=True)

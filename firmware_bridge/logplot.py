@@ -1,7 +1,8 @@
 """Figures of a flight log (``flatmpc log plot``): position, commands against ``U``, error and timing.
 
 Each function takes a parsed :class:`~firmware_bridge.flightlog.FlightLog` and returns a
-:class:`matplotlib.figure.Figure`; the phases of the flight are shaded.
+:class:`matplotlib.figure.Figure`; the phases of the flight are shaded and each safety event
+(its first row in the log) is a vertical line.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from matplotlib.figure import Figure
 
 from firmware_bridge.flightlog import FlightLog
 from flatmpc.config import ModelConfig
+from flatmpc.fileio import atomic_open
 
 PHASE_COLORS = {"takeoff": "tab:orange", "track": "tab:green", "land": "tab:red", "blind_land": "tab:purple"}
 AXES = "xyz"
@@ -27,6 +29,20 @@ def _shade_phases(ax: Axes, log: FlightLog) -> None:
             ax.axvspan(t[on].min(), t[on].max(), color=color, alpha=0.12, lw=0, label=phase)
 
 
+def safety_events(log: FlightLog) -> list[tuple[float, str, str]]:
+    """``(t s, event, action)`` of each event's first row in the log, in time order."""
+    seen: dict[str, tuple[float, str, str]] = {}
+    for t, event, action in zip(log["t"], log["safety_event"], log["safety_action"], strict=True):
+        if event != "none" and event not in seen:
+            seen[event] = (float(t), str(event), str(action))
+    return sorted(seen.values())
+
+
+def _mark_events(ax: Axes, log: FlightLog) -> None:
+    for t, event, action in safety_events(log):
+        ax.axvline(t, color="k", lw=1, ls=":", label=f"{event} -> {action}")
+
+
 def fig_position(log: FlightLog) -> Figure:
     """Mocap pose, estimate and reference per axis (cf. Fig. 5)."""
     fig = Figure(figsize=(8, 6.5))
@@ -34,6 +50,7 @@ def fig_position(log: FlightLog) -> Figure:
     t = log["t"]
     for ax, axis in zip(axes, AXES, strict=True):
         _shade_phases(ax, log)
+        _mark_events(ax, log)
         ax.plot(t, log[f"ref_{axis}"], "k--", lw=1, label="reference")
         ax.plot(t, log[f"pose_{axis}"], ".", ms=2, label="mocap pose")
         ax.plot(t, log[f"est_{axis}"], lw=1, label="estimate")
@@ -86,8 +103,11 @@ def fig_tracking(log: FlightLog) -> Figure:
     ax1.set(ylabel="error (cm)", title="Tracking error (estimate - reference)")
     ax1.grid(alpha=0.3)
     ax1.legend(fontsize=8)
-    ax2.plot(t, log["solve_us"][track], ".")
-    ax2.set(xlabel="t (s)", ylabel="solve time (us)", yscale="log", title="MPC solve time")
+    solve_us = log["solve_us"][track]
+    ax2.plot(t, solve_us, ".")
+    ax2.set(xlabel="t (s)", ylabel="solve time (us)", title="MPC solve time")
+    if np.any(solve_us > 0):
+        ax2.set_yscale("log")
     ax2.grid(alpha=0.3)
     return fig
 
@@ -104,6 +124,7 @@ def write_log_figures(log: FlightLog, model: ModelConfig, out: str | Path) -> li
     paths = []
     for name, fig in figures.items():
         fig.tight_layout()
-        fig.savefig(folder / name, dpi=110)
+        with atomic_open(folder / name, "wb") as f:
+            fig.savefig(f, format="png", dpi=110)
         paths.append(folder / name)
     return paths

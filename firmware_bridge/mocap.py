@@ -54,7 +54,13 @@ from typing import Any, Final, Literal, Self
 import numpy as np
 import qtm_rt
 
-from flatmpc.errors import FlatmpcError
+from firmware_bridge.errors import (
+    MalformedFrameError,
+    MocapConfigError,
+    MocapConnectError,
+    MocapError,
+    UnknownBodyError,
+)
 
 LOG = logging.getLogger(__name__)
 
@@ -100,26 +106,6 @@ class SourceStatus(Enum):
     STREAMING = "streaming"
     DISCONNECTED = "disconnected"
     STOPPED = "stopped"
-
-
-class MocapConfigError(FlatmpcError, ValueError):
-    """Invalid motion-capture settings."""
-
-
-class MocapError(FlatmpcError, RuntimeError):
-    """A motion-capture source could not do what was asked."""
-
-
-class MocapConnectError(MocapError):
-    """QTM was absent, refused the connection or did not answer in time."""
-
-
-class UnknownBodyError(MocapError, ValueError):
-    """The requested rigid body is not defined in QTM."""
-
-
-class MalformedFrameError(MocapError, ValueError):
-    """A data packet could not be decoded into a pose."""
 
 
 # --------------------------------------------------------------------------------------------

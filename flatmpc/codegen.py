@@ -13,8 +13,13 @@ Three steps, as in osqp/TinyMPC code generation:
    same problem, same bytes; no timestamps.
 2. :func:`build` compiles it with gcc (``-std=c99 -Wall -Werror``, libm only) into a static and a
    shared library.
-3. :class:`CompiledSolver` loads the shared library with ctypes and solves one step, returning an
-   :class:`~flatmpc.mpc.MpcSolution` like the other backends.
+3. :class:`~flatmpc.solvers.compiled.CompiledSolver` loads it (or the solver CasADi generates,
+   :mod:`flatmpc.casadi_codegen`) with ctypes.
+
+The C contract has one source: the status and warm-start numbers come from
+:mod:`flatmpc.status` and the size of ``flatmpc_solution`` from :func:`solution_struct`, both
+written into the generated ``flatmpc_status.h``; the C compiler checks the size
+(``FLATMPC_SOLUTION_BYTES``) and the loader checks ``flatmpc_solution_bytes()`` again.
 """
 
 from __future__ import annotations
@@ -26,7 +31,6 @@ import logging
 import shutil
 import subprocess
 import tempfile
-import time
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -36,29 +40,28 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import linalg, sparse
 
-from flatmpc.errors import FlatmpcError, SolverUnavailableError
+from flatmpc.errors import CodegenError
+from flatmpc.fileio import write_atomic
 from flatmpc.flatness import Array
-from flatmpc.mpc import CondensedQCQP, MpcSolution
-from flatmpc.status import SolveStatus
+from flatmpc.mpc import CondensedQCQP
+from flatmpc.status import SolveStatus, WarmStart
 
 log = logging.getLogger(__name__)
 
 STATIC_LIB = "libflatmpc_solver.a"
 SHARED_LIB = "libflatmpc_solver.so"
 CORE_SOURCES = ("flatmpc_qp.c", "flatmpc_solver.c")
-CORE_HEADERS = ("flatmpc_qp.h", "flatmpc_solver.h")
+CORE_HEADERS = ("flatmpc_real.h", "flatmpc_qp.h", "flatmpc_solver.h")
 CASADI_FILE = "flatmpc_casadi.c"
-COLD, WARM_SHIFTED = 0, 2  # flatmpc_warm_start in flatmpc_solver.h
+DIMS_HEADER = "flatmpc_dims.h"
+STATUS_HEADER = "flatmpc_status.h"
 BASE_CFLAGS = ("-std=c99", "-O3", "-Wall", "-Werror", "-fPIC")
+# flatmpc_real (flatmpc_real.h): the C type and the extra flags of each precision
+PRECISIONS: dict[str, tuple[type[ctypes.c_double] | type[ctypes.c_float], tuple[str, ...]]] = {
+    "double": (ctypes.c_double, ()),
+    "single": (ctypes.c_float, ("-DFLATMPC_SINGLE", "-Wdouble-promotion")),
+}
 NX, NU = 6, 3
-
-
-class CodegenError(FlatmpcError, RuntimeError):
-    """Generation or compilation of the C solver failed (e.g. gcc missing or failing)."""
-
-
-class SolverInputError(FlatmpcError, ValueError):
-    """An argument of :meth:`CompiledSolver.solve` has the wrong shape or value."""
 
 
 @dataclass(frozen=True)
@@ -70,7 +73,8 @@ class BuildArtifacts:
 
 
 def _c_array(ctype: str, name: str, values: ArrayLike) -> str:
-    """``static const <ctype> name[len] = {...};`` with round-trip (repr) literals."""
+    """``static const <ctype> name[len] = {...};`` with round-trip (repr) literals (of the double;
+    a float build rounds them once, at compile time)."""
     flat = np.asarray(values).ravel()
     items = [str(int(v)) for v in flat] if ctype == "int" else [repr(float(v)) for v in flat]
     lines = [", ".join(items[i : i + 8]) for i in range(0, len(items), 8)]
@@ -110,6 +114,57 @@ def fingerprint(qp: CondensedQCQP) -> str:
     for name in ("H", "A", "b0", "Bp", "L", "Sx"):
         h.update(_c_array("double", name, getattr(qp, name)).encode())
     return h.hexdigest()
+
+
+def solution_struct(
+    nz: int, plan_len: int, real: type[ctypes.c_double] | type[ctypes.c_float] = ctypes.c_double
+) -> type[ctypes.Structure]:
+    """ctypes layout of ``flatmpc_solution`` (flatmpc_solver.h) for ``n = nz``, ``6 (N+1) = plan_len``
+    and the build's ``flatmpc_real`` (``real``, :data:`PRECISIONS`).
+
+    The single description of the struct: its ``ctypes.sizeof`` is emitted as
+    ``FLATMPC_SOLUTION_BYTES`` (checked by the C compiler) and checked again at load.
+    """
+    fields = [
+        ("x0", real * NX),
+        ("v0", real * NU),
+        ("z", real * nz),
+        ("plan", real * plan_len),
+        ("status", ctypes.c_int),
+        ("iterations", ctypes.c_int),
+        ("qp_solves", ctypes.c_int),
+        ("mu", real),
+        ("objective", real),
+        ("primal_residual", real),
+        ("dual_residual", real),
+        ("c_time_us", ctypes.c_double),
+    ]
+    return type("FlatmpcSolution", (ctypes.Structure,), {"_fields_": fields})
+
+
+def _enum(c_name: str, prefix: str, members: type[SolveStatus] | type[WarmStart]) -> str:
+    items = ",\n".join(f"    {prefix}{m.name} = {int(m)}" for m in members)
+    return f"typedef enum {{\n{items}\n}} {c_name};\n"
+
+
+def status_header(nz: int, plan_len: int, solver: str = "flatmpc") -> str:
+    """``flatmpc_status.h``: the enums of :mod:`flatmpc.status` and ``sizeof(flatmpc_solution)``."""
+    size = ctypes.sizeof(solution_struct(nz, plan_len))
+    size_single = ctypes.sizeof(solution_struct(nz, plan_len, ctypes.c_float))
+    return (
+        "/* flatmpc_status.h -- generated by flatmpc.codegen from flatmpc/status.py: the numbers of\n"
+        " * the C API and the size of flatmpc_solution (flatmpc_solver.h). */\n"
+        "#ifndef FLATMPC_STATUS_H\n#define FLATMPC_STATUS_H\n\n"
+        "/* flatmpc.status.SolveStatus */\n"
+        + _enum("flatmpc_status", "FLATMPC_", SolveStatus)
+        + "\n/* flatmpc.status.WarmStart: the warm argument of flatmpc_solve() */\n"
+        + _enum("flatmpc_warm_start", "FLATMPC_", WarmStart)
+        + f"\n/* ctypes.sizeof(flatmpc.codegen.solution_struct(n, 6 (N + 1))) */\n"
+        f"#ifdef FLATMPC_SINGLE\n#define FLATMPC_SOLUTION_BYTES {size_single}\n"
+        f"#else\n#define FLATMPC_SOLUTION_BYTES {size}\n#endif\n"
+        f'#define FLATMPC_SOLVER_KIND "{solver}"\n'
+        "\n#endif /* FLATMPC_STATUS_H */\n"
+    )
 
 
 def _dims_header(qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Function, ...]) -> str:
@@ -192,6 +247,28 @@ def _inverse_factor(H: Array) -> Array:
     return linalg.solve_triangular(Lc, np.eye(H.shape[0]), lower=True).T
 
 
+def mu_factor(qp: CondensedQCQP) -> tuple[Array, Array, Array]:
+    """``(F, G, s)``: ``J(mu) = J0 (I + mu E'E)^{-1/2} = J0 + F' diag(d(mu)) G``, ``d_k(mu) =
+    ((1 + mu s_k)^{-1/2} - 1) / s_k``, a factor of ``H + mu L'L`` (``J' (H + mu L'L) J = I``) for
+    every ``mu >= 0``; ``E = L J0 = V diag(s)^{1/2} W'``, rows ``F_k = J0 E' V_k``, ``G_k = V_k' E``."""
+    J0 = _inverse_factor(qp.H)
+    E = qp.L @ J0
+    s, V = np.linalg.eigh(E @ E.T)
+    return (J0 @ E.T @ V).T, V.T @ E, np.maximum(s, 0.0)
+
+
+def z_rows_reduced(qp: CondensedQCQP) -> tuple[Array, Array]:
+    """``(G, C^{-T})``: rows ``g_i = C^{-1} a_i`` (m_z, 6) of the unit Z rows ``a_i`` (they touch
+    ``x*_0`` only) with ``C C' = P0 = ((H^{-1})[:6, :6])^{-1}``, the Hessian in ``x*_0`` of the
+    cost minimised over the inputs: with the Z rows alone the QP is ``min 0.5 ||y||^2`` s.t.
+    ``G y <= b``, ``x*_0 = C^{-T} y``."""
+    P0 = np.linalg.inv(np.linalg.inv(qp.H)[:NX, :NX])
+    C = np.linalg.cholesky(0.5 * (P0 + P0.T))
+    rows = qp.A[: qp.m_z, :NX] / _row_norms(qp)[: qp.m_z, None]
+    Cinv = linalg.solve_triangular(C, np.eye(NX), lower=True)
+    return rows @ Cinv.T, Cinv.T
+
+
 def _shifted_rows(qp: CondensedQCQP) -> Array:
     """Row index of each constraint one stage earlier: Z rows stay, V* rows of stage i move to
     stage i - 1, those of stage 0 leave (-1). Rows: m_z of Z, then m_v per stage (eq. 23)."""
@@ -204,25 +281,44 @@ def _shifted_rows(qp: CondensedQCQP) -> Array:
 
 def _data_header(qp: CondensedQCQP, rows: RowGroups) -> str:
     mu_scale = float(np.trace(qp.H) / np.sum(qp.L**2))
+    F, G, s = mu_factor(qp)
+    Zg, CinvT = z_rows_reduced(qp)
     parts = [
         "/* flatmpc_data.h -- generated by flatmpc.codegen: data of min 0.5 z'Hz s.t. A z <= b,\n"
         " * ||L z||^2 <= eps_f (eqs. 22-23). Included by flatmpc_solver.c only. */\n"
         "#ifndef FLATMPC_DATA_H\n#define FLATMPC_DATA_H\n\n",
         "/* H (n, n) row-major, the cost of eq. 22 */\n",
-        _c_array("double", "flatmpc_H", qp.H),
+        _c_array("flatmpc_real", "flatmpc_H", qp.H),
+        f"/* b0 of the {qp.m_z} Z rows (eq. 23b) over their norms: the fast exit (x~ in Z and 0 in V*\n"
+        " * make z = 0 the optimum) tests b = Z_b + (unit row) . x~ >= 0 on them first */\n"
+        f"#define FLATMPC_Z_ROWS {qp.m_z}\n",
+        _c_array("flatmpc_real", "flatmpc_Z_b", qp.b0[: qp.m_z] / _row_norms(qp)[: qp.m_z]),
+        "/* the Z rows alone reduce to x*_0 with Hessian P0 = (H^{-1})[:6, :6]^{-1} = C C': in\n"
+        " * y = C' x*_0 they read g_i' y <= b_i with g_i = C^{-1} a_i (Z rows, 6) row-major, the\n"
+        " * active-set guess of a cold start (left out by -DFLATMPC_NO_COLD_GUESS: 9 KB of flash) */\n",
+        "#ifndef FLATMPC_NO_COLD_GUESS\n",
+        _c_array("flatmpc_real", "flatmpc_Z_g", Zg),
+        "/* C^{-T} (6, 6) row-major: x*_0 = C^{-T} y; 1 / ||g_i||: distances in y */\n",
+        _c_array("flatmpc_real", "flatmpc_Z_CinvT", CinvT),
+        _c_array("flatmpc_real", "flatmpc_Z_ginv", 1.0 / np.linalg.norm(Zg, axis=1)),
+        "#endif\n",
         "/* L (6, n) row-major: x*_N' P x*_N = ||L z||^2 */\n",
-        _c_array("double", "flatmpc_L", qp.L),
+        _c_array("flatmpc_real", "flatmpc_L", qp.L),
         "/* J0 = Lc^{-T}, H = Lc Lc', column-major (n, n): the offline factor for mu = 0 */\n",
-        _c_array("double", "flatmpc_J0", _inverse_factor(qp.H).T),
+        _c_array("flatmpc_real", "flatmpc_J0", _inverse_factor(qp.H).T),
         f"/* trace(H) / trace(L'L): the scale of the ellipsoid multiplier mu */\n"
-        f"#define FLATMPC_MU_SCALE {mu_scale!r}\n",
-        "/* L'L (n, n) row-major: the Hessian is H + mu L'L */\n",
-        _c_array("double", "flatmpc_LtL", qp.L.T @ qp.L),
+        f"#define FLATMPC_MU_SCALE FLATMPC_R({mu_scale!r})\n",
+        "/* J(mu) = J0 + sum_k d_k(mu) F_k G_k, d_k = ((1 + mu s_k)^{-1/2} - 1) / s_k: a factor of\n"
+        " * the Hessian H + mu L'L (J' (H + mu L'L) J = I), with E = L J0 = V' diag(s)^{1/2} U', F_k\n"
+        " * = J0 E' V_k (rows of flatmpc_J_F, (6, n)), G_k = V_k' E (rows of flatmpc_J_G, (6, n)) */\n",
+        _c_array("flatmpc_real", "flatmpc_J_F", F),
+        _c_array("flatmpc_real", "flatmpc_J_G", G),
+        _c_array("flatmpc_real", "flatmpc_J_s", s),
         "/* A (m, n) with unit-norm rows, grouped by columns (flatmpc_rows): Z rows (eq. 23b), then\n"
         " * V* rows per stage (eq. 23c) */\n",
         _c_array("int", "flatmpc_A_start", rows.start),
         _c_array("int", "flatmpc_A_col", rows.col),
-        _c_array("double", "flatmpc_A_val", rows.val),
+        _c_array("flatmpc_real", "flatmpc_A_val", rows.val),
         _c_array("int", "flatmpc_A_group", rows.group),
         "/* row of the same constraint one stage earlier (m,), -1 for the V* rows of stage 0:\n"
         " * the receding-horizon shift of a warm active set */\n",
@@ -241,38 +337,64 @@ def generate(qp: CondensedQCQP, out_dir: str | Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     functions = _casadi_functions(qp)
     rows = RowGroups.of(qp)
-    (out / "flatmpc_dims.h").write_text(_dims_header(qp, rows, functions))
-    (out / "flatmpc_data.h").write_text(_data_header(qp, rows))
-    cg = ca.CodeGenerator(CASADI_FILE, {"with_header": True, "casadi_int": "int"})
+    write_atomic(out / DIMS_HEADER, _dims_header(qp, rows, functions))
+    write_atomic(out / STATUS_HEADER, status_header(qp.n, NX * (qp.N + 1)))
+    write_atomic(out / "flatmpc_data.h", _data_header(qp, rows))
+    # casadi_real is flatmpc_real: the evaluations follow the precision of the build
+    cg = ca.CodeGenerator(
+        CASADI_FILE, {"with_header": True, "casadi_int": "int", "casadi_real": "flatmpc_real"}
+    )
+    cg.add_include("flatmpc_real.h", True)
     for f in functions:
         cg.add(f)
     cg.generate(f"{out}/")  # CasADi takes a directory prefix here, the file name stays bare
     core = resources.files("flatmpc") / "csrc"
     for name in CORE_SOURCES + CORE_HEADERS:
-        (out / name).write_text((core / name).read_text())
+        write_atomic(out / name, (core / name).read_text())
     log.info("generated C solver for n=%d, m=%d in %s", qp.n, qp.m, out)
     return out
 
 
+def library_names(precision: str = "double") -> tuple[str, str]:
+    """File names ``(static, shared)`` of the libraries of one precision (see :data:`PRECISIONS`)."""
+    if precision not in PRECISIONS:
+        raise CodegenError(f"unknown precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    if precision == "double":
+        return STATIC_LIB, SHARED_LIB
+    return f"libflatmpc_solver_{precision}.a", f"libflatmpc_solver_{precision}.so"
+
+
 def build(
-    out_dir: str | Path, native: bool = False, cc: str = "gcc", defines: tuple[str, ...] = ()
+    out_dir: str | Path,
+    native: bool = False,
+    cc: str = "gcc",
+    defines: tuple[str, ...] = (),
+    precision: str = "double",
 ) -> BuildArtifacts:
-    """Compile the sources written by :func:`generate` into ``libflatmpc_solver.{a,so}``.
+    """Compile the sources written by :func:`generate` into ``libflatmpc_solver.{a,so}``
+    (``libflatmpc_solver_single.{a,so}`` for ``precision="single"``, float throughout).
 
     ``native`` adds ``-march=native`` (faster, not portable to other CPUs); ``defines`` are
     extra ``NAME=VALUE`` macros, e.g. ``("FLATMPC_QP_MAX_ITER=50",)`` (limits in flatmpc_solver.c).
     """
     out = Path(out_dir)
+    static_name, shared_name = library_names(precision)
     if shutil.which(cc) is None:
         raise CodegenError(f"C compiler {cc!r} not found; install gcc to build the solver")
-    flags = [*BASE_CFLAGS, *(["-march=native"] if native else []), *(f"-D{d}" for d in defines)]
+    flags = [
+        *BASE_CFLAGS,
+        *PRECISIONS[precision][1],
+        *(["-march=native"] if native else []),
+        *(f"-D{d}" for d in defines),
+    ]
+    suffix = "" if precision == "double" else f"_{precision}"
     objects = []
     try:
         for src in (*CORE_SOURCES, CASADI_FILE):
-            obj = out / (Path(src).stem + ".o")
+            obj = out / (Path(src).stem + suffix + ".o")
             subprocess.check_call([cc, *flags, "-I", str(out), "-c", str(out / src), "-o", str(obj)])
             objects.append(str(obj))
-        static, shared = out / STATIC_LIB, out / SHARED_LIB
+        static, shared = out / static_name, out / shared_name
         static.unlink(missing_ok=True)
         subprocess.check_call(["ar", "rcs", str(static), *objects])
         # link into a temporary name and rename: a loaded old .so is never overwritten in place
@@ -283,142 +405,3 @@ def build(
         raise CodegenError(f"building the C solver in {out} failed: {exc}") from exc
     log.info("built %s and %s", static, shared)
     return BuildArtifacts(static=static, shared=shared)
-
-
-class _Dim:
-    """Indices of ``flatmpc_dim()`` (``flatmpc_dim_index`` in flatmpc_solver.h)."""
-
-    NZ, NC, NX, NU, HORIZON, NV_ROWS, PLAN_LEN = range(7)
-
-
-def _solution_struct(nz: int, plan_len: int) -> type[ctypes.Structure]:
-    """ctypes mirror of ``flatmpc_solution`` for the library's dimensions."""
-    fields = [
-        ("x0", ctypes.c_double * NX),
-        ("v0", ctypes.c_double * NU),
-        ("z", ctypes.c_double * nz),
-        ("plan", ctypes.c_double * plan_len),
-        ("status", ctypes.c_int),
-        ("iterations", ctypes.c_int),
-        ("qp_solves", ctypes.c_int),
-        ("mu", ctypes.c_double),
-        ("objective", ctypes.c_double),
-        ("primal_residual", ctypes.c_double),
-        ("dual_residual", ctypes.c_double),
-    ]
-    return type("FlatmpcSolution", (ctypes.Structure,), {"_fields_": fields})
-
-
-class CompiledSolver:
-    """The generated C solver, loaded from ``libflatmpc_solver.so`` (a file or its build folder).
-
-    With ``qp`` given, the library must have been generated for exactly that problem (same
-    :func:`fingerprint`), else :class:`~flatmpc.errors.SolverUnavailableError` asks to rebuild.
-
-    Attributes: ``n``, ``m``, ``horizon``, ``m_v`` (problem dimensions read from the library),
-    ``workspace_bytes`` (``sizeof(flatmpc_workspace)``, the solver's whole memory), and
-    ``last_mu``, ``last_qp_solves`` (diagnostics of the last solve).
-    """
-
-    name = "codegen"
-
-    def __init__(self, lib_path: str | Path, qp: CondensedQCQP | None = None) -> None:
-        path = Path(lib_path)
-        if path.is_dir():
-            path = path / SHARED_LIB
-        if not path.is_file():
-            raise SolverUnavailableError(
-                f"compiled MPC solver not found at {path}; run `make codegen` "
-                "(or `flatmpc codegen --design FILE --out DIR`) first"
-            )
-        lib = ctypes.CDLL(str(path.resolve()))
-        lib.flatmpc_dim.restype = ctypes.c_int
-        lib.flatmpc_dim.argtypes = [ctypes.c_int]
-        lib.flatmpc_workspace_bytes.restype = ctypes.c_size_t
-        lib.flatmpc_init.argtypes = [ctypes.c_void_p]
-        lib.flatmpc_init.restype = None
-        lib.flatmpc_fingerprint.restype = ctypes.c_char_p
-        self.fingerprint = lib.flatmpc_fingerprint().decode()
-        if qp is not None and self.fingerprint != fingerprint(qp):
-            raise SolverUnavailableError(
-                f"the compiled solver in {path} was generated for a different design; "
-                "run `make codegen` (or `flatmpc codegen`) for this one"
-            )
-        self.n = lib.flatmpc_dim(_Dim.NZ)
-        self.m = lib.flatmpc_dim(_Dim.NC)
-        self.horizon = lib.flatmpc_dim(_Dim.HORIZON)
-        self.m_v = lib.flatmpc_dim(_Dim.NV_ROWS)
-        self._plan_len = lib.flatmpc_dim(_Dim.PLAN_LEN)
-        self._Solution = _solution_struct(self.n, self._plan_len)
-        dptr = ctypes.POINTER(ctypes.c_double)
-        lib.flatmpc_solve.restype = ctypes.c_int
-        lib.flatmpc_solve.argtypes = [
-            ctypes.c_void_p,
-            dptr,
-            dptr,
-            ctypes.c_double,
-            ctypes.c_int,
-            ctypes.POINTER(self._Solution),
-        ]
-        self.workspace_bytes = int(lib.flatmpc_workspace_bytes())
-        self._workspace = (ctypes.c_double * ((self.workspace_bytes + 7) // 8))()
-        self._solution = self._Solution()
-        self._x = np.zeros(NX)
-        self._v = np.zeros(self.m_v)
-        self._x_ptr = self._x.ctypes.data_as(dptr)  # fixed buffers: pointers made once
-        self._v_ptr = self._v.ctypes.data_as(dptr)
-        self._sol_ref = ctypes.byref(self._solution)
-        self._lib = lib
-        self.last_mu = float("nan")
-        self.last_qp_solves = 0
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the warm start (the next solve is cold)."""
-        self._lib.flatmpc_init(self._workspace)
-
-    def solve(self, x_tilde: ArrayLike, vstar_rhs: ArrayLike, eps_f: float, warm: bool = True) -> MpcSolution:
-        """One step of eqs. 22-23 for the measured error ``x~ (6,)``, the V* right-hand side
-        ``vstar_rhs (m_v,)`` and the terminal level ``eps_f > 0``.
-
-        ``warm`` starts from the active set of the last optimal solve shifted by one stage (the
-        receding-horizon warm start, ``FLATMPC_WARM_SHIFTED``); mu is recomputed exactly on it.
-        Only an OPTIMAL status (checked in C against the problem data) carries a plan; otherwise
-        the arrays are NaN. ``solve_us`` is the wall time of the C call including ctypes.
-        """
-        self._x[:] = self._checked(x_tilde, NX, "x_tilde")
-        self._v[:] = self._checked(vstar_rhs, self.m_v, "vstar_rhs")
-        if not (np.isfinite(eps_f) and eps_f > 0.0):
-            raise SolverInputError(f"eps_f must be a finite positive number, got {eps_f!r}")
-        sol, eps, start_mode = self._solution, float(eps_f), WARM_SHIFTED if warm else COLD
-        start = time.perf_counter()
-        self._lib.flatmpc_solve(self._workspace, self._x_ptr, self._v_ptr, eps, start_mode, self._sol_ref)
-        elapsed = 1e6 * (time.perf_counter() - start)
-        status = SolveStatus(sol.status)
-        self.last_mu, self.last_qp_solves = float(sol.mu), int(sol.qp_solves)
-        N = self.horizon
-        if status.ok:
-            z = np.ctypeslib.as_array(sol.z).copy()
-            plan = np.ctypeslib.as_array(sol.plan).reshape(N + 1, NX).copy()
-        else:
-            z = np.full(self.n, np.nan)
-            plan = np.full((N + 1, NX), np.nan)
-        return MpcSolution(
-            status=status,
-            x0=z[:NX].copy(),
-            v0=z[NX : NX + NU].copy(),
-            X=plan,
-            V=z[NX:].reshape(N, NU),
-            objective=float(sol.objective) if status.ok else float("nan"),
-            iterations=int(sol.iterations),
-            solve_us=elapsed,
-            primal_residual=float(sol.primal_residual),
-            dual_residual=float(sol.dual_residual),
-        )
-
-    @staticmethod
-    def _checked(values: ArrayLike, length: int, name: str) -> Array:
-        arr = np.asarray(values, dtype=float).ravel()
-        if arr.shape != (length,) or not np.all(np.isfinite(arr)):
-            raise SolverInputError(f"{name} must be {length} finite numbers, got shape {np.shape(values)}")
-        return arr

@@ -24,6 +24,9 @@ class Command:
         iterations: solver iterations.
         solve_us: wall time of the solve, microseconds.
         fallback: True when the documented fallback produced this command.
+        recovery: True when the recovery law (full input set, no tube) produced this command.
+        compensation: offset-free compensation ``-d^_k`` included in ``v`` (m/s^2, shape (3,));
+            zero without offset-free action (:mod:`flatmpc.offset_free`).
     """
 
     T: float
@@ -36,3 +39,5 @@ class Command:
     iterations: int = 0
     solve_us: float = 0.0
     fallback: bool = False
+    compensation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    recovery: bool = False

@@ -29,3 +29,43 @@ class ReferenceTrajectoryError(FlatmpcError, ValueError):
 
 class SolverUnavailableError(FlatmpcError, RuntimeError):
     """The compiled C solver is missing; ``make codegen`` builds it."""
+
+
+class SolverInputError(FlatmpcError, ValueError):
+    """An argument of a solver's ``solve`` has the wrong shape or value."""
+
+
+class CodegenError(FlatmpcError, RuntimeError):
+    """Generation or compilation of the C solver failed (e.g. gcc missing or failing)."""
+
+
+class EmbeddedToolchainError(FlatmpcError, RuntimeError):
+    """The cross compiler or QEMU is missing, or the emulator run failed."""
+
+
+class CalibrationError(FlatmpcError, ValueError):
+    """A file that is neither a flight log nor a sim trace, or has too few consecutive steps."""
+
+
+class NotebookError(FlatmpcError, RuntimeError):
+    """The notebook folder is missing or a notebook cannot be read."""
+
+
+class SimArgumentError(FlatmpcError, ValueError):
+    """A ``flatmpc sim`` option combination that cannot work."""
+
+
+class FlightArgumentError(FlatmpcError, ValueError):
+    """A ``flatmpc fly`` option combination that cannot work."""
+
+
+class DesignFileError(ConfigError):
+    """A design file is unreadable, malformed, edited, or disagrees with its own config."""
+
+
+class DesignCheckError(FlatmpcError, ValueError):
+    """A design's own checks (Propositions 1-2) fail; ``sim`` and ``fly`` refuse it without ``--force``."""
+
+
+class OutputPathError(FlatmpcError, OSError):
+    """An output file or folder cannot be written (missing, not a folder, or read-only)."""

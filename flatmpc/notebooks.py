@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flatmpc.errors import FlatmpcError
+from flatmpc.errors import NotebookError
 
 log = logging.getLogger("flatmpc.notebooks")  # also under ``python -m``
 
@@ -29,10 +29,6 @@ DEFAULT_OUT = ROOT / "build" / "notebooks"
 KERNEL_NAME = "flatmpc-current-python"
 CELL_TIMEOUT_S = 300
 """Upper bound for one cell, s; each notebook as a whole is meant to take well under a minute."""
-
-
-class NotebookError(FlatmpcError, RuntimeError):
-    """The notebook folder is missing or a notebook cannot be read."""
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 from scipy.spatial import ConvexHull
 
 from flatmpc.config import ApproximationConfig, ModelConfig
+from flatmpc.fileio import atomic_open
 from flatmpc.reference import Reference
 from flatmpc.sets import Polytope, vc_inner
 from flatmpc.simulate import Episode
@@ -125,7 +126,7 @@ def fig_tracking(ep: Episode) -> Figure:
         ax.set_ylabel(f"{AXES[i]} (m)")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
-    axes[0].set_title(f"Position tracking: {ep.reference}  (RMS {100 * ep.rms_m():.2f} cm)")
+    axes[0].set_title(f"Position tracking: {ep.reference}  (RMS {100 * ep.rms_axis_mean_m():.2f} cm)")
     axes[-1].set_xlabel("t (s)")
     return fig
 
@@ -212,6 +213,7 @@ def write_episode_figures(
     for file, fig in figures.items():
         path = folder / file
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        with atomic_open(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=110)
         paths.append(path)
     return paths

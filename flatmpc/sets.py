@@ -65,14 +65,21 @@ class Polytope:
 
     @staticmethod
     def from_vertices(points: ArrayLike, decimals: int = 9) -> Polytope:
-        """Convex hull of ``points (k, n)``; coplanar facets of the triangulation are merged."""
+        """Convex hull of ``points (k, n)``; coplanar facets of the triangulation are merged.
+
+        Qhull returns one equation per simplex of the triangulation; simplices of one facet
+        give the same equation up to rounding. Only the key that finds those duplicates is
+        rounded (``decimals``); each facet keeps the exact equation of one of its simplices, so
+        it passes through the hull's vertices to machine precision.
+        """
         P = np.atleast_2d(np.asarray(points, dtype=float))
         if P.shape[1] == 1:
             lo, hi = P.min(axis=0), P.max(axis=0)
             return Polytope.box(lo, hi)
         hull = ConvexHull(P)
         eq = hull.equations  # rows [a, -b] with a unit-norm: a x - b <= 0 inside
-        merged = np.unique(np.round(eq, decimals), axis=0)
+        _, first = np.unique(np.round(eq, decimals), axis=0, return_index=True)
+        merged = eq[np.sort(first)]
         return Polytope(merged[:, :-1], -merged[:, -1], P[hull.vertices])
 
     @staticmethod

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from flatmpc.bench import time_episode, time_synthesis
 from flatmpc.config import Config
-from flatmpc.controller import DEFAULT_LIBRARY
 from flatmpc.reference import by_name
 from flatmpc.synthesis import synthesize
 
@@ -12,5 +11,5 @@ from flatmpc.synthesis import synthesize
 def test_timing_helpers(config: Config) -> None:
     assert time_synthesis(config, repeats=1)["median_s"] > 0
     ref = by_name("waypoints", config)
-    ep = time_episode(synthesize(config, V_ref=ref.vref_box()), ref, DEFAULT_LIBRARY, repeats=1)
+    ep = time_episode(synthesize(config, V_ref=ref.vref_box()), ref, None, repeats=1)
     assert ep["steps"] == 225 and ep["simulated_s"] == 45.0 and ep["median_s"] > 0

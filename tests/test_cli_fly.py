@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from firmware_bridge.flightlog import read_flight_log
+
 pytestmark = pytest.mark.slow
 
 
@@ -34,14 +36,104 @@ def test_simulated_flight_and_its_log(tmp_path: Path) -> None:
     res = run("fly", "--ref", str(ref), "--log", str(tmp_path / "logs"), "--json")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
-    for key in ("rms_m", "duration_s", "setpoints_sent", "setpoint_rate_hz", "safety_events", "log_path"):
+    for key in (
+        "rms_norm_m",
+        "duration_s",
+        "setpoints_sent",
+        "setpoint_rate_hz",
+        "safety_events",
+        "log_path",
+    ):
         assert key in out
-    assert out["safety_events"] == [] and out["rms_m"] < 0.05
+    assert out["safety_events"] == [] and out["rms_norm_m"] < 0.05
     assert 90 < out["setpoint_rate_hz"] < 110
     plot = run("log", "plot", out["log_path"], "--out", str(tmp_path / "figs"))
     assert plot.returncode == 0, plot.stderr
     pngs = sorted((tmp_path / "figs").glob("*.png"))
     assert len(pngs) == 3 and all(p.stat().st_size > 10_000 for p in pngs)
+
+
+def _hover_reference(path: Path, seconds: float = 6.0) -> Path:
+    path.write_text(f"time,x,y,z\n0,0.6,0,0.5\n{seconds},0.6,0,0.5\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("fault", "event"),
+    [
+        ("mocap-loss@6", "mocap_lost"),
+        ("low-battery@6", "low_battery"),
+        ("stall@6:3", "control_stall"),
+        ("sigint@6", "operator_land"),
+    ],
+)
+def test_fault_drill_lands_and_reports_the_event_everywhere(tmp_path: Path, fault: str, event: str) -> None:
+    ref = _hover_reference(tmp_path / "hover.csv")
+    res = run(
+        "fly", "--ref", str(ref), "--backend", "clarabel", "--log", str(tmp_path), "--fault", fault, "--json"
+    )
+    assert res.returncode == 1, res.stderr  # a safety landing is not a clean flight
+    out = json.loads(res.stdout)  # stdout is exactly one JSON object
+    stop = out["motor_stop"]
+    assert stop["z_m"] < 0.08 and abs(stop["vz_mps"]) < 0.5
+    assert out["outcome"] == "landed"
+    # a loaded CI machine may add an event of its own (e.g. mocap frames late): look for ours
+    ours = next((e for e in out["safety_events"] if e["event"] == event), None)
+    assert ours is not None, f"the drill did not play: {out['safety_events']}"
+    assert ours["action"] == "LAND" and ours["t_s"] > 5.0
+    assert all(e["action"] == "LAND" for e in out["safety_events"])
+    log = read_flight_log(out["log_path"])
+    assert event in set(log["safety_event"])
+    assert event in [e["event"] for e in log.meta["summary"]["safety_events"]]
+    assert "pre-flight checks:" in res.stderr  # the list is shown, on stderr with --json
+
+
+def test_a_failing_disk_lands_and_the_sidecar_says_the_log_was_cut_short(tmp_path: Path) -> None:
+    """Files of the flight process may not grow past 8 kB (``RLIMIT_FSIZE``: the write fails with
+    EFBIG, as a full disk fails with ENOSPC): the CSV fails a few seconds into the flight."""
+    import resource
+
+    def small_disk() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8000, 8000))
+
+    ref = _hover_reference(tmp_path / "hover.csv")
+    args = ["fly", "--ref", str(ref), "--backend", "clarabel", "--log", str(tmp_path / "logs"), "--json"]
+    res = subprocess.run(
+        [sys.executable, "-m", "flatmpc", *args],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        preexec_fn=small_disk,
+    )
+    assert res.returncode == 1, res.stderr
+    out = json.loads(res.stdout)
+    assert "log_failure" in [e["event"] for e in out["safety_events"]] and out["outcome"] == "landed"
+    assert out["motor_stop"]["z_m"] < 0.08 and abs(out["motor_stop"]["vz_mps"]) < 0.5
+    assert "write failed" in out["log_cut_short"]
+    log = read_flight_log(out["log_path"])
+    assert log.meta["cut_short"] == out["log_cut_short"] and log.complete
+
+
+def test_thrust_maps_that_cannot_fly_the_design_are_refused() -> None:
+    base = ("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7", "--qtm", "127.0.0.1", "--body", "cf")
+    for option, reason in [
+        (("--mass", "0.032", "--hover-thrust", "41800"), "below the design's T_max"),
+        (("--mass", "0.06"), "hover thrust"),
+        (("--mass", "10"), "hover thrust"),
+    ]:
+        res = run(*base, *option, "--backend", "clarabel")
+        assert res.returncode == 2 and reason in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+
+
+def test_fault_drills_are_for_the_mock_only() -> None:
+    res = run("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7", "--fault", "sigint@1")
+    assert res.returncode == 2 and "drills on the mock" in res.stderr
+
+
+def test_a_malformed_fault_is_a_one_line_error() -> None:
+    res = run("fly", "--fault", "meteor@3", "--backend", "clarabel")
+    assert res.returncode == 2 and "meteor" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_hardware_needs_the_mocap_options() -> None:

@@ -36,9 +36,11 @@ def test_sim_json_and_figures(ref: str, tmp_path: Path) -> None:
     out = json.loads(res.stdout)
     for key in (
         "episodes",
-        "rms_m",
-        "rms_m_max",
+        "rms_axis_mean_m",
+        "rms_axis_mean_m_max",
         "tube_violations",
+        "w_max_ratio",
+        "w_outside_fraction",
         "input_violations",
         "solver_failures",
         "solve_us_median",
@@ -65,3 +67,32 @@ def test_bad_reference_file_is_a_clear_error(tmp_path: Path) -> None:
     res = run("sim", "--ref", str(bad))
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("--plant-drag", "0.4,x,0.5"),
+        ("--plant-drag", "0.4,0.4"),
+        ("--w-inject", "-0.01"),
+        ("--runs", "2", "--trace", "t.csv"),
+    ],
+)
+def test_sim_option_errors_are_one_line(args: tuple[str, ...], tmp_path: Path) -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "flatmpc", "sim", "--ref", "circle", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert not (tmp_path / "t.csv").exists()
+
+
+def test_sim_mismatched_plant_reports_w_outside_W() -> None:
+    """The paper's model on a plant with drag: the realized w leaves W (drag is not in W)."""
+    res = run("sim", "--ref", "circle", "--disturbance", "none", "--plant-drag", "0.4,0.4,0.5", "--json")
+    out = json.loads(res.stdout)
+    assert out["w_outside_fraction"] > 0.3 and out["w_max_ratio"] > 1.2
+    assert out["plant_drag"] == [0.4, 0.4, 0.5] and out["model_drag"] == [0.0, 0.0, 0.0]

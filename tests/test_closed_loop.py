@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flatmpc.config import Config
+from flatmpc.config import Config, merge
 from flatmpc.controller import TubeController
 from flatmpc.errors import ReferenceTrajectoryError
 from flatmpc.flatness import in_input_set
@@ -34,8 +34,10 @@ def test_tube_and_input_guarantees(case, disturbance: str, backend: str) -> None
     assert summary["max_error_m"] < 0.3
 
 
-def test_error_shrinks_into_Z_from_an_offset(config: Config) -> None:
-    """Eq. 26: the nominal error x~*_k converges to 0, so x~_k ends inside Z."""
+def test_error_shrinks_into_Z_from_an_offset() -> None:
+    """Eq. 26: the nominal error x~*_k converges to 0, so x~_k ends inside Z (Algorithm 1 as in
+    the paper: recovery law off)."""
+    config = merge({"tuning": {"recovery_level": 0.0}})
     ref = by_name("circle", config)
     design = synthesize(config, V_ref=ref.vref_box())
     ctrl = TubeController(design, ref, backend="clarabel")
@@ -49,6 +51,38 @@ def test_error_shrinks_into_Z_from_an_offset(config: Config) -> None:
     assert np.linalg.norm(err[-1]) < 1e-3  # with w = 0 the error itself vanishes
 
 
+def test_recovery_law_outside_the_tube() -> None:
+    """An error thrown out of the predicted tube (a -0.5 m height kick after step 0) gets the
+    full-input-set law K x~ (u in U), the MPC resumes inside Z, and the correction of the large
+    height error is stronger than the MPC's."""
+    config = merge({"tuning": {"recovery_level": 1.0}})
+    ref = by_name("circle", config)
+    design = synthesize(config, V_ref=ref.vref_box())
+    kick = np.array([0.0, 0.0, 0.0, 0.0, -0.5, 0.0])
+    ctrl = TubeController(design, ref, backend="clarabel")
+    first = ctrl.step(ref.x_ref[0], 0.0, 0)
+    assert not first.recovery and ctrl.recoveries == 0
+    x1 = ref.x_ref[1] + kick
+    cmd = ctrl.step(x1, 0.0, 1)
+    assert cmd.recovery and ctrl.recoveries == 1 and np.all(np.isnan(cmd.x_nominal))
+    firm = cmd.v[2] - ref.v_ref[1, 2]
+    np.testing.assert_allclose(firm, design.K[2, 4] * -0.5, rtol=1e-9)  # the whole K x~ fits in V_c^in
+    paper = TubeController(
+        synthesize(merge({"tuning": {"recovery_level": 0.0}}), V_ref=ref.vref_box()), ref, backend="clarabel"
+    )
+    soft = paper.step(x1, 0.0, 1).v[2] - ref.v_ref[1, 2]
+    assert firm > 1.5 * soft > 0
+    x = x1
+    for k in range(2, 40):  # the exact plant without w: recovery until back in Z, then the MPC
+        x = design.A @ x + design.B @ cmd.v
+        cmd = ctrl.step(x, 0.0, k)
+        assert cmd.recovery == (not design.Z.contains(x - ref.x_ref[k])[0] and ctrl.recovering)
+    assert not ctrl.recovering and ctrl.recoveries == 1 and cmd.status.ok
+    # a run that starts outside Z has no previous tube: the MPC steers it back, as in the paper
+    ep = run_episode(ctrl, x0_offset=kick, disturbance="none")
+    assert ctrl.recoveries == 1 and np.all(ep.in_tube) and np.all(ep.in_U)
+
+
 def test_sinusoidal_yaw_keeps_the_guarantees(case) -> None:
     design, ref = case
     ctrl = TubeController(design, ref, backend="clarabel")
@@ -60,10 +94,10 @@ def test_sinusoidal_yaw_keeps_the_guarantees(case) -> None:
 def test_inner_loop_lag_is_measured_not_hidden(case) -> None:
     design, ref = case
     ctrl = TubeController(design, ref, backend="clarabel")
-    ideal = run_episode(ctrl, disturbance="none").rms_m()
+    ideal = run_episode(ctrl, disturbance="none").rms_axis_mean_m()
     lagged = run_episode(
         TubeController(design, ref, backend="clarabel"), disturbance="none", inner_loop_tau=0.08
-    ).rms_m()
+    ).rms_axis_mean_m()
     assert lagged > ideal
 
 

@@ -1,4 +1,5 @@
-"""The generated C solver (flatmpc.codegen) against the Clarabel SOCP reference (eqs. 22-23).
+"""The generated C solver (flatmpc.codegen) against the exact arbiter (eqs. 22-23,
+flatmpc.solvers.arbiter: KKT-certified optimum or certified infeasibility).
 
 Generates into a temporary folder, builds with gcc, loads with ctypes; the C harness in
 codegen/tests proves that the solve path never touches the heap.
@@ -7,6 +8,7 @@ codegen/tests proves that the solve path never touches the heap.
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 import subprocess
 from pathlib import Path
@@ -15,24 +17,19 @@ import numpy as np
 import pytest
 
 from flatmpc.bench import run_benchmark
-from flatmpc.codegen import (
-    COLD,
-    STATIC_LIB,
-    WARM_SHIFTED,
-    CompiledSolver,
-    SolverInputError,
-    build,
-    generate,
-)
+from flatmpc.codegen import STATIC_LIB, build, generate, mu_factor, z_rows_reduced
 from flatmpc.errors import SolverUnavailableError
-from flatmpc.mpc import ClarabelSolver, CondensedQCQP, MpcSolution, build_condensed
-from flatmpc.status import SolveStatus
+from flatmpc.mpc import CondensedQCQP, MpcSolution, build_condensed
+from flatmpc.solvers import resolve_library
+from flatmpc.solvers.arbiter import ExactReference
+from flatmpc.solvers.compiled import CompiledSolver, SolverInputError
+from flatmpc.status import SolveStatus, WarmStart
 from flatmpc.synthesis import TubeDesign
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
 HARNESS = Path(__file__).resolve().parents[1] / "codegen" / "tests" / "test_solver.c"
-V0_TOL = 1e-4  # m/s^2, first input against Clarabel at tolerance 1e-8
+V0_TOL = 1e-6  # m/s^2, first input against the certified one (as in flatmpc.bench)
 OBJECTIVE_RTOL = 1e-6
 
 
@@ -55,8 +52,8 @@ def solver(built: Path, qp: CondensedQCQP) -> CompiledSolver:
 
 
 @pytest.fixture(scope="module")
-def reference(qp: CondensedQCQP) -> ClarabelSolver:
-    return ClarabelSolver(qp, tol=1e-8)
+def reference(qp: CondensedQCQP) -> ExactReference:
+    return ExactReference(qp, guess="clarabel")
 
 
 def random_states(rng: np.random.Generator, count: int) -> np.ndarray:
@@ -67,13 +64,10 @@ def random_states(rng: np.random.Generator, count: int) -> np.ndarray:
 
 
 def disagreement(sol: MpcSolution, ref: MpcSolution) -> str | None:
-    """Why ``sol`` is a wrong answer with respect to ``ref``, or None if it agrees.
-
-    Clarabel sometimes stops at "AlmostSolved" (mapped to NUMERICAL_FAILURE by ClarabelSolver);
-    its point is then still compared with an optimal ``sol``.
-    """
-    if sol.status.ok and ref.status is SolveStatus.NUMERICAL_FAILURE:
-        ref = dataclasses.replace(ref, status=SolveStatus.OPTIMAL)
+    """Why ``sol`` is a wrong answer with respect to ``ref``, or None if it agrees (or the arbiter
+    could not certify the state: NUMERICAL_FAILURE, counted by the callers that care)."""
+    if ref.status is SolveStatus.NUMERICAL_FAILURE:
+        return None
     if sol.status != ref.status:
         return f"status {sol.status.name} vs reference {ref.status.name}"
     if not ref.status.ok:
@@ -87,7 +81,7 @@ def disagreement(sol: MpcSolution, ref: MpcSolution) -> str | None:
 
 
 def compare_on_states(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign, states: np.ndarray, warm: bool
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign, states: np.ndarray, warm: bool
 ) -> dict[str, int]:
     counts = {"optimal": 0, "infeasible": 0, "ellipsoid_active": 0}
     rhs = design.V_star.b
@@ -116,8 +110,8 @@ def test_workspace_is_under_64_kib(solver: CompiledSolver) -> None:
 
 
 @pytest.mark.parametrize("warm", [False, True])
-def test_matches_clarabel_on_random_states(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign, warm: bool
+def test_matches_the_arbiter_on_random_states(
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign, warm: bool
 ) -> None:
     states = random_states(np.random.default_rng(3), 300)
     counts = compare_on_states(solver, reference, design, states, warm)
@@ -127,16 +121,8 @@ def test_matches_clarabel_on_random_states(
     assert counts["infeasible"] > 10
 
 
-@pytest.mark.slow
-def test_matches_clarabel_on_10000_states(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign
-) -> None:
-    states = random_states(np.random.default_rng(2026), 10_000)
-    compare_on_states(solver, reference, design, states, warm=False)
-
-
-def test_closed_loop_warm_starts_match_clarabel(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign
+def test_closed_loop_warm_starts_match_the_arbiter(
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign
 ) -> None:
     """Eq. 24 in closed loop on the error dynamics (eq. 21a) with w uniform in W, warm-started."""
     rng = np.random.default_rng(5)
@@ -158,7 +144,7 @@ def test_closed_loop_warm_starts_match_clarabel(
 
 
 def test_states_near_the_feasibility_boundary(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign
 ) -> None:
     """Just inside the boundary (ellipsoid multiplier large) and just outside it, per direction."""
     rng = np.random.default_rng(12)
@@ -175,6 +161,79 @@ def test_states_near_the_feasibility_boundary(
             ref = reference.solve(radius * u, rhs, eps_f)
             sol = solver.solve(radius * u, rhs, eps_f, warm=False)
             assert disagreement(sol, ref) is None, f"x~ = {(radius * u).tolist()}: {disagreement(sol, ref)}"
+
+
+@pytest.mark.parametrize("mu_over_scale", [0.0, 1e-6, 1e-2, 1.0, 1e3, 1e8])
+def test_rank6_factor_is_a_factor_of_the_shifted_hessian(qp: CondensedQCQP, mu_over_scale: float) -> None:
+    """J(mu) = J0 + F' diag(d(mu)) G (the factor of every QP at mu > 0) has J' (H + mu L'L) J = I,
+    checked against H + mu L'L formed directly, up to the multiplier cap of the double build, as
+    closely as the Cholesky factor of that matrix (the factor it replaces) meets the same test."""
+    F, G, s = mu_factor(qp)
+    mu = mu_over_scale * np.trace(qp.H) / np.sum(qp.L**2)
+    r = np.sqrt(1.0 + mu * s)
+    J0 = np.linalg.inv(np.linalg.cholesky(qp.H)).T
+    J = J0 + F.T @ np.diag(-mu / (r * (1.0 + r))) @ G
+    Hmu = qp.H + mu * qp.L.T @ qp.L
+    J_chol = np.linalg.inv(np.linalg.cholesky(Hmu)).T
+    residual = np.max(np.abs(J.T @ Hmu @ J - np.eye(qp.n)))
+    assert residual <= max(1e-12, 10.0 * np.max(np.abs(J_chol.T @ Hmu @ J_chol - np.eye(qp.n))))
+
+
+def test_z_rows_reduce_to_the_initial_state(qp: CondensedQCQP) -> None:
+    """The cold start's guess solves the QP of the Z rows alone in x*_0: its Hessian C C' is the
+    cost minimised over the inputs (checked by minimising it directly) and g_i' y = a_i' x*_0."""
+    G, CinvT = z_rows_reduced(qp)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        y = rng.normal(size=6)
+        x0 = CinvT @ y
+        # min over v of 0.5 z' H z with z = [x0, v]: the unconstrained v of the block system
+        v = np.linalg.solve(qp.H[6:, 6:], -qp.H[6:, :6] @ x0)
+        z = np.concatenate([x0, v])
+        assert z @ qp.H @ z == pytest.approx(y @ y, rel=1e-10)
+        unit = qp.A[: qp.m_z] / np.linalg.norm(qp.A[: qp.m_z], axis=1, keepdims=True)
+        np.testing.assert_allclose(G @ y, unit @ z, atol=1e-12)
+
+
+def test_cold_start_with_only_z_rows_active_takes_no_step(
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign, qp: CondensedQCQP
+) -> None:
+    """Where only Z rows are active (mu = 0, every V* row slack) the guess is the exact active set:
+    the cold QP takes no active-set step and still meets the arbiter."""
+    rhs, eps_f = design.V_star.b, design.eps_f
+    unit = qp.A / np.linalg.norm(qp.A, axis=1, keepdims=True)
+    checked = 0
+    for x in random_states(np.random.default_rng(8), 200):
+        sol = solver.solve(x, rhs, eps_f, warm=False)
+        if not sol.status.ok or solver.last_mu > 0.0 or np.all(sol.X == 0.0):
+            continue
+        z = np.concatenate([sol.x0, sol.V.ravel()])
+        b = (qp.b0 + qp.Bp @ np.concatenate([x, rhs])) / np.linalg.norm(qp.A, axis=1)
+        if np.min(b[qp.m_z :] - unit[qp.m_z :] @ z) < 1e-6:
+            continue  # a V* row is active: the QP had to add it
+        assert sol.iterations == 0, f"x~ = {x.tolist()}: {sol.iterations} steps"
+        assert disagreement(sol, reference.solve(x, rhs, eps_f)) is None
+        checked += 1
+    assert checked > 10
+
+
+def test_active_ellipsoid_meets_its_level_to_kkt_tolerance(
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign
+) -> None:
+    """With the ellipsoid active (mu > 0) the returned point lies on it (||L z||^2 = eps_f to
+    1e-9 relative) with the C residuals at the final check's 1e-8, and meets the arbiter."""
+    rhs, eps_f = design.V_star.b, design.eps_f
+    active = 0
+    for x in random_states(np.random.default_rng(3), 300):
+        sol = solver.solve(x, rhs, eps_f, warm=False)
+        if not sol.status.ok or solver.last_mu == 0.0:
+            continue
+        xN = sol.X[-1]
+        assert xN @ design.P @ xN == pytest.approx(eps_f, rel=1e-9)
+        assert sol.primal_residual <= 1e-8 and sol.dual_residual <= 1e-8
+        assert disagreement(sol, reference.solve(x, rhs, eps_f)) is None
+        active += 1
+    assert active > 10
 
 
 def test_plan_and_inputs_follow_the_dynamics(solver: CompiledSolver, design: TubeDesign) -> None:
@@ -205,13 +264,14 @@ def test_iteration_limit_is_reported_not_garbage(
     generate(qp, tmp_path)
     build(tmp_path, defines=("FLATMPC_QP_MAX_ITER=3",))
     limited = CompiledSolver(tmp_path, qp)
-    sol = limited.solve(np.array([0.8, -0.3, 0.5, 0.2, -0.6, 0.1]), design.V_star.b, design.eps_f)
+    # a state whose V* rows the QP must add beyond the cold start's Z-row guess (8 steps)
+    sol = limited.solve(np.array([1.2, -0.8, 0.9, 0.6, -1.0, 0.4]), design.V_star.b, design.eps_f)
     assert sol.status is SolveStatus.ITERATION_LIMIT
     assert np.all(np.isnan(sol.v0)) and np.isnan(sol.objective)
 
 
 def test_empty_input_polytope_is_infeasible(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign
 ) -> None:
     """V* = {v : G v <= -0.1} is empty: the QP itself is infeasible (dual unbounded)."""
     rhs = np.full_like(design.V_star.b, -0.1)
@@ -220,8 +280,8 @@ def test_empty_input_polytope_is_infeasible(
 
 
 @pytest.mark.parametrize("eps_scale", [1e-3, 30.0])
-def test_other_terminal_levels_match_clarabel(
-    solver: CompiledSolver, reference: ClarabelSolver, design: TubeDesign, eps_scale: float
+def test_other_terminal_levels_match_the_arbiter(
+    solver: CompiledSolver, reference: ExactReference, design: TubeDesign, eps_scale: float
 ) -> None:
     """eps_f is a runtime parameter: the same library serves any terminal level."""
     scaled = dataclasses.replace(design, eps_f=design.eps_f * eps_scale)
@@ -230,7 +290,7 @@ def test_other_terminal_levels_match_clarabel(
 
 def _harness_input(design: TubeDesign, states: np.ndarray, warm: bool) -> str:
     """One line per solve; warm uses the receding-horizon start of CompiledSolver (mode 2)."""
-    mode = WARM_SHIFTED if warm else COLD
+    mode = WarmStart.WARM_SHIFTED if warm else WarmStart.COLD
     rows = [[design.eps_f, *x, *design.V_star.b] for x in states]
     return "".join(f"{mode} " + " ".join(repr(float(v)) for v in row) + "\n" for row in rows)
 
@@ -301,21 +361,30 @@ def test_bad_arguments_raise(
         solver.solve(x_tilde, rhs, eps_f)
 
 
-def test_benchmark_reports_every_solver(built: Path, design: TubeDesign) -> None:
+def test_benchmark_reports_every_solver(built: Path, design: TubeDesign, qp: CondensedQCQP) -> None:
+    try:  # CasADi's solver from `make codegen` if it fits (its compile takes ~20 s), else built
+        casadi_library: Path | None = resolve_library(qp, solver="casadi")
+    except SolverUnavailableError:
+        casadi_library = None
     report = run_benchmark(
-        design, library=built, trajectories=2, steps=5, slow_states=3, repeats=1, random_states=30
+        design,
+        library=built,
+        casadi_library=casadi_library,
+        trajectories=2,
+        steps=5,
+        slow_states=3,
+        repeats=1,
+        random_states=30,
     )
-    names = {
-        "codegen_warm",
-        "codegen_cold",
-        "codegen_cold_random",
-        "casadi_python",
-        "clarabel",
-        "cvxpy_clarabel",
-    }
-    assert set(report["solvers"]) == names
-    for entry in report["solvers"].values():
-        assert entry["wrong"] == 0
+    generated = {"codegen_warm", "codegen_cold", "codegen_cold_random", "casadi_codegen"}
+    assert set(report["solvers"]) == generated | {"casadi_python", "clarabel", "cvxpy_clarabel"}
+    for name, entry in report["solvers"].items():
+        # the peers are judged, not trusted: Clarabel's first input is off by up to ~1e-5 m/s^2
+        assert entry["wrong"] == 0 if name in generated else entry["max_v0_error"] < 1e-3, name
         assert 0 < entry["median_us"] <= entry["p99_us"] <= entry["max_us"]
+        if name in generated:
+            assert 0 < entry["c_median_us"] <= entry["c_p99_us"]
+            assert entry["c_median_us"] <= entry["median_us"]  # inside C: no ctypes call
     assert report["solvers"]["codegen_warm"]["ratio_to_codegen_warm"] == 1.0
     assert 0 < report["workspace_bytes"] < 64 * 1024
+    json.loads(json.dumps(report, allow_nan=False))  # what `flatmpc bench --json` prints

@@ -82,6 +82,7 @@ def test_each_row_is_on_disk_before_the_next_step(tmp_path: Path) -> None:
     log = FlightLogWriter(tmp_path, {}, name="f")
     log.write(_record(0))
     log.write(_record(1))
+    assert log.wait_written()
     assert read_flight_log(tmp_path / "f.csv").rows == 2  # read while still open
     log.close()
 
@@ -135,3 +136,34 @@ def test_log_of_a_killed_run_is_complete_and_parseable(tmp_path: Path) -> None:
     np.testing.assert_array_equal(parsed["k"], np.arange(parsed.rows))
     assert not parsed.complete and parsed.meta["design_hash"] == "h"
     json.loads((tmp_path / "aborted.json").read_text())  # the sidecar is valid JSON
+
+
+def test_two_logs_opened_in_the_same_second_get_different_files(tmp_path: Path) -> None:
+    first, second = FlightLogWriter(tmp_path, {"n": 1}), FlightLogWriter(tmp_path, {"n": 2})
+    named = FlightLogWriter(tmp_path, {"n": 3}, name=first.csv_path.stem)  # even with a forced name
+    assert len({first.csv_path, second.csv_path, named.csv_path}) == 3
+    for log in (first, second, named):
+        log.write(_record(0))
+        log.close()
+    assert [read_flight_log(log.csv_path).meta["n"] for log in (first, second, named)] == [1, 2, 3]
+
+
+def test_a_full_queue_cuts_the_log_short(tmp_path: Path) -> None:
+    reasons: list[str] = []
+    log = FlightLogWriter(tmp_path, {}, name="f", queue_rows=1, on_failure=reasons.append)
+    t0 = time.perf_counter()
+    for k in range(200):
+        log.write(_record(k))
+    assert time.perf_counter() - t0 < 0.5  # bounded: it never waited for the disk
+    log.close()
+    assert reasons and "behind" in reasons[0]
+    assert read_flight_log(tmp_path / "f.csv").meta["cut_short"] == reasons[0]
+
+
+def test_the_sidecar_is_replaced_atomically(tmp_path: Path) -> None:
+    log = FlightLogWriter(tmp_path, {"a": 1}, name="f")
+    inode = os.stat(tmp_path / "f.json").st_ino
+    log.close()
+    assert os.stat(tmp_path / "f.json").st_ino != inode  # a new file renamed over the old one
+    assert not list(tmp_path.glob(".*tmp"))
+    assert json.loads((tmp_path / "f.json").read_text())["a"] == 1

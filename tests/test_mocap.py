@@ -23,7 +23,6 @@ import qtm_rt.packet as qp
 from qtm_rt.protocol import QTMProtocol
 from scipy.spatial.transform import Rotation
 
-from firmware_bridge import mock_qtm
 from firmware_bridge.estimator import MocapHealth, MonitorSettings, PoseMonitor, PoseTracker
 from firmware_bridge.mocap import (
     QTM_DEFAULT_PORT,
@@ -43,7 +42,8 @@ from firmware_bridge.mocap import (
     qtm_euler_from_matrix,
     quaternion_from_matrix,
 )
-from firmware_bridge.mock_qtm import MockQtmServer, ServerMode
+from firmware_bridge.sim import mock_qtm
+from firmware_bridge.sim.mock_qtm import MockQtmServer, ServerMode
 
 G = 9.81
 RNG = np.random.default_rng(7)

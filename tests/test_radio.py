@@ -10,8 +10,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from firmware_bridge.mock_radio import MockCrazyflie, MockSettings, Watchdog
-from firmware_bridge.radio import CrazyflieLink, RadioConfig, RadioError
+from firmware_bridge.radio import CrazyflieLink, DescentPlan, RadioConfig, RadioError
+from firmware_bridge.sim.mock_crazyflie import MockCrazyflie, MockSettings, Watchdog
 from firmware_bridge.wire import ThrustMap
 from flatmpc.command import Command
 
@@ -38,7 +38,46 @@ def test_zero_thrust_unlock_comes_first_after_the_params(link: CrazyflieLink, mo
     assert setpoints[first_nonzero].thrust_applied > 0  # the unlock worked
     assert mock.param("stabilizer.estimator") == 2
     assert mock.param("flightmode.stabModeYaw") == 1
-    assert ("kalman.resetEstimation", 1) in mock.param_writes
+    assert not any(name == "kalman.resetEstimation" for name, _ in mock.param_writes)  # the flight's job
+
+
+def test_estimator_reset_pulses_the_parameter(link: CrazyflieLink, mock: MockCrazyflie) -> None:
+    link.reset_estimator(0.3)
+    resets = [value for name, value in mock.param_writes if name == "kalman.resetEstimation"]
+    assert resets == [1, 0]
+    if link.has_param("kalman.initialYaw"):
+        assert mock.param("kalman.initialYaw") == pytest.approx(0.3)
+
+
+def test_the_stream_watchdog_flies_the_descent_plan_without_fresh_commands(
+    link: CrazyflieLink, mock: MockCrazyflie
+) -> None:
+    down = link.encode(Command(T=8.8, phi=0.0, theta=0.0))
+    hold = link.encode(Command(T=9.6, phi=0.0, theta=0.0))
+    plan = DescentPlan(((0.2, down), (0.5, hold)))
+    link.set_watchdog(0.1, lambda: plan)
+    link.set_command(Command(T=10.5, phi=0.05, theta=0.0))
+    t_fresh = link.last_sent_at
+    assert link.plan_done.wait(2.0)
+    assert link.plan_reason == "watchdog" and link.plan_started_at is not None
+    assert 0.1 <= link.plan_started_at - t_fresh < 0.13  # the stale command held for 0.1 s only
+    assert link.motors_stopped_at is not None
+    assert 0.5 <= link.motors_stopped_at - link.plan_started_at < 0.55  # the plan's full time
+    thrusts = [s.wire.thrust for s in mock.received()[0]]
+    assert down.thrust in thrusts and hold.thrust in thrusts
+    assert mock.wait_for(lambda m: bool(m.stop_times) and not m.state().motors_on, 1.0)
+    # a command after the watchdog took over is not sent (the plan keeps the drone)
+    with pytest.raises(RadioError, match="not streaming"):
+        link.set_command(Command(T=12.0, phi=0.0, theta=0.0))
+
+
+def test_no_watchdog_descent_while_fresh_commands_come(link: CrazyflieLink, mock: MockCrazyflie) -> None:
+    plan = DescentPlan(((0.2, link.encode(Command(T=8.8, phi=0.0, theta=0.0))),))
+    link.set_watchdog(0.1, lambda: plan)
+    for _ in range(10):
+        link.set_command(Command(T=9.81, phi=0.0, theta=0.0))
+        time.sleep(0.05)
+    assert not link.descending_open_loop
 
 
 @pytest.mark.parametrize(("T", "phi", "theta"), [(9.81, 0.1, -0.05), (12.0, -0.08, 0.12), (7.5, 0.0, 0.17)])
@@ -63,7 +102,7 @@ def test_wire_decoded_by_the_mock_matches_the_command(
 def test_the_plant_accelerates_as_eq2_says(link: CrazyflieLink, mock: MockCrazyflie) -> None:
     """theta > 0 pushes toward +x and phi > 0 toward -y (eq. 2 at yaw 0)."""
     link.set_command(Command(T=11.0, phi=0.1, theta=0.1))
-    time.sleep(0.6)
+    time.sleep(0.8)  # the mock's rotor lag and drag slow the climb
     x = mock.state().x
     assert x[4] > 0.05  # airborne
     assert x[1] > 0.05 and x[3] < -0.05

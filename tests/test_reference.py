@@ -10,19 +10,26 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.integrate import quad
 
 from flatmpc.config import Config, merge
+from flatmpc.controller import check_compatible
 from flatmpc.errors import ReferenceTrajectoryError
 from flatmpc.reference import (
+    TS_REL_TOL,
     Reference,
     by_name,
     check_reference,
+    check_ts,
     circle,
     load_csv,
+    smoothstep,
+    smoothstep_integral,
     waypoints,
 )
+from flatmpc.reference.smoothstep import MIN_JERK_PEAK_SPEED
 from flatmpc.sets import vc_contains, vc_inner
-from flatmpc.synthesis import synthesize
+from flatmpc.synthesis import TubeDesign, synthesize
 
 # eq. 27, typed from the paper: cm, times 10; t_r in N^9(0, 45) s, both ends included.
 PAPER_WAYPOINTS = (
@@ -289,6 +296,54 @@ def test_box_outside_vc_in_even_when_samples_are_inside(config: Config) -> None:
 def test_check_reference_wants_the_design_sampling_time(circ: Reference) -> None:
     with pytest.raises(ReferenceTrajectoryError, match="ts"):
         check_reference(circ, merge({"model": {"ts": 0.1}}))
+
+
+@pytest.mark.parametrize("factor", [0.0, 0.5, 2.0, 1e3])
+def test_one_ts_tolerance_for_the_config_and_the_controller(
+    factor: float, config: Config, design: TubeDesign
+) -> None:
+    """The reference's check (eq. 20b) and the controller's agree: the same ``ts`` within TS_REL_TOL."""
+    ref = hand_made(config.model.ts * (1.0 + factor * TS_REL_TOL), np.zeros((3, 3)))
+    checks = (
+        lambda: check_ts(ref, config.model.ts),
+        lambda: check_reference(ref, config),
+        lambda: check_compatible(design, ref),
+    )
+    for check in checks:
+        if factor <= 1.0:
+            check()
+        else:
+            with pytest.raises(ReferenceTrajectoryError, match=r"sampled at ts = .* but the design at ts ="):
+                check()
+
+
+# --- the quintic smoothstep (Ref. 2's transitions, the bridge's take-off and landing) -------------
+
+QUINTIC = np.polynomial.Polynomial([0.0, 0.0, 0.0, 10.0, -15.0, 6.0])
+
+
+def test_smoothstep_rises_from_rest_to_rest() -> None:
+    ends = np.array([0.0, 1.0])
+    np.testing.assert_array_equal(smoothstep(ends), ends)
+    for nu in (1, 2):
+        np.testing.assert_array_equal(smoothstep(ends, nu=nu), 0.0)
+    grid = np.linspace(0.0, 1.0, 2001)
+    assert np.all(np.diff(smoothstep(grid)) > 0)
+    np.testing.assert_allclose(smoothstep(1.0 - grid), 1.0 - smoothstep(grid), atol=1e-15)
+    assert smoothstep(grid, nu=1).max() == pytest.approx(MIN_JERK_PEAK_SPEED, abs=1e-12)
+    with pytest.raises(ValueError, match="nu = 3"):
+        smoothstep(0.5, nu=3)
+
+
+@given(st.floats(-1.0, 2.0))
+def test_smoothstep_against_the_polynomial_and_its_integral(u: float) -> None:
+    """Each derivative is numpy's derivative of the quintic inside [0, 1] and constant outside."""
+    c = min(max(u, 0.0), 1.0)
+    for nu in (0, 1, 2):
+        expected = QUINTIC.deriv(nu)(c) if 0.0 < u < 1.0 or nu == 0 else 0.0
+        assert float(smoothstep(u, nu=nu)) == pytest.approx(expected, abs=1e-12)
+    integral, _ = quad(lambda x: float(smoothstep(x)), 0.0, u, points=[0.0, 1.0] if u > 1.0 else None)
+    assert float(smoothstep_integral(u)) == pytest.approx(integral, abs=1e-10)
 
 
 # --- synthesis from each reference's box --------------------------------------------------------

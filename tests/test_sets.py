@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 
 from flatmpc.config import ApproximationConfig, default_config
 from flatmpc.flatness import in_input_set, phi_psi
+from flatmpc.invariant import rpi_violation
 from flatmpc.sets import Polytope, vc_contains, vc_inner, vc_inner_points, vc_volume, volume_ratio
+from flatmpc.synthesis import TubeDesign
 
 MODEL = default_config().model
 
@@ -91,3 +93,27 @@ def test_minkowski_and_linear_map() -> None:
     assert s2.volume() == pytest.approx(16.0)
     rot = sq.linear_map([[0, -1], [1, 0]])
     assert rot.volume() == pytest.approx(4.0)
+
+
+def test_from_vertices_facets_pass_through_the_vertices_exactly() -> None:
+    """Each merged facet keeps an exact Qhull equation: every vertex is inside to rounding, and
+    every facet touches the hull (max a_i' v - b_i = 0 to machine precision)."""
+    rng = np.random.default_rng(4)
+    angles = np.sort(rng.uniform(0.0, 2 * np.pi, 400))
+    points = np.c_[np.cos(angles), 0.3 * np.sin(angles)] * (1.0 + 1e-7 * rng.normal(size=(400, 1)))
+    P = Polytope.from_vertices(points)
+    gaps = P.A @ P.vertices.T - P.b[:, None]
+    assert np.max(gaps) <= 1e-15
+    np.testing.assert_allclose(np.max(gaps, axis=1), 0.0, atol=1e-15)
+
+
+def test_design_Z_is_rpi_without_tolerance(design: TubeDesign) -> None:
+    """A_cl Z (+) W inside Z (eq. 25) with no slack: the largest support excess is <= 0."""
+    assert rpi_violation(design.A_cl, design.Z, design.W) <= 0.0
+
+
+def test_rounded_facets_would_break_the_rpi_margin(design: TubeDesign) -> None:
+    """The check above can fail: facets rounded to 9 decimals (the old merge) move Z's corners
+    and give a positive excess."""
+    rounded = [Polytope(np.round(f.A, 9), np.round(f.b, 9)).with_vertices() for f in design.Z.factors]
+    assert rpi_violation(design.A_cl, Polytope.product(*rounded), design.W) > 0.0

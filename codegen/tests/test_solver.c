@@ -13,7 +13,9 @@
  * No heap allocation in the solve path: malloc/calloc/realloc/free are interposed (forwarded
  * to glibc's __libc_* entry points); any call while a solve runs aborts with exit code 3.
  * Compiled with -DFLATMPC_HARNESS_SELF_TEST it allocates inside that window on purpose, to
- * show the check is live. The harness also prints sizeof(flatmpc_workspace) on stderr.
+ * show the check is live. With -DFLATMPC_HARNESS_COUNT_HEAP (for CasADi's generated solver,
+ * whose QP solver DAQP allocates) heap calls are counted instead and printed as "heap_calls N".
+ * The harness also prints sizeof(flatmpc_workspace) on stderr.
  */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -30,8 +32,14 @@ extern void *__libc_realloc(void *ptr, size_t size);
 extern void __libc_free(void *ptr);
 
 static volatile int in_solve = 0;
+static volatile long heap_calls = 0; /* counted with -DFLATMPC_HARNESS_COUNT_HEAP */
 
 static void forbidden(const char *what) {
+#ifdef FLATMPC_HARNESS_COUNT_HEAP
+    (void)what;
+    heap_calls += 1;
+    return;
+#endif
     static const char msg[] = "test_solver: heap call during flatmpc_solve: ";
     (void)!write(2, msg, sizeof(msg) - 1);
     (void)!write(2, what, strlen(what));
@@ -110,5 +118,8 @@ int main(int argc, char **argv) {
     }
     fclose(in);
     fclose(out);
+#ifdef FLATMPC_HARNESS_COUNT_HEAP
+    fprintf(stderr, "heap_calls %ld\n", heap_calls);
+#endif
     return 0;
 }

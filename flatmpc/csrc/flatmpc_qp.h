@@ -8,6 +8,7 @@
  * minimiser is z = 0 and the dual method starts there (cold) or from a given active set (warm).
  *
  * Factors (Goldfarb & Idnani 1983): with Hmu = Lc Lc' and the active normals N = [a_i'] (n, q),
+ * (the caller puts any J with J' Hmu J = I in qp->J, e.g. Lc^{-T}, before a solve),
  *     J = Lc^{-T} Q,   Lc^{-1} N = Q [R; 0],   so that  J' Hmu J = I  and  J1 R = Hmu^{-1} N.
  * J1 = J[:, 0:q] spans the active normals, J2 = J[:, q:n] their Hmu-orthogonal complement.
  * The constraint rows are sparse (each touches one stage: 2 or 3 entries), scaled to unit
@@ -18,12 +19,12 @@
 #define FLATMPC_QP_H
 
 #include "flatmpc_dims.h"
+#include "flatmpc_real.h"
 
 typedef enum {
     FLATMPC_QP_OPTIMAL = 0,
     FLATMPC_QP_ITERATION_LIMIT = 1,
-    FLATMPC_QP_INFEASIBLE = 2,   /* the polytope A z <= b is empty (dual unbounded) */
-    FLATMPC_QP_NOT_CONVEX = 3    /* Hmu is not numerically positive definite */
+    FLATMPC_QP_INFEASIBLE = 2    /* the polytope A z <= b is empty (dual unbounded) */
 } flatmpc_qp_status;
 
 /* A (m, n) with unit-norm rows, in G = FLATMPC_ROW_GROUPS groups of consecutive rows that
@@ -34,60 +35,61 @@ typedef enum {
 typedef struct {
     const int *start;    /* (G + 1,) */
     const int *col;      /* (G, W)   */
-    const double *val;   /* (W m,)   */
+    const flatmpc_real *val;   /* (W m,)   */
     const int *group;    /* (m,): the group of each row */
 } flatmpc_rows;
 
 typedef struct {
-    double J[FLATMPC_NZ * FLATMPC_NZ];  /* (n, n) column-major, J' Hmu J = I               */
-    double R[FLATMPC_NZ * FLATMPC_NZ];  /* (n, n) column-major, leading (q, q) upper triang. */
-    double z[FLATMPC_NZ];               /* (n,)  current primal point                       */
-    double u[FLATMPC_NZ];               /* (q,)  multipliers of the active constraints >= 0 */
-    double d[FLATMPC_NZ];               /* (n,)  scratch: J' a_p                            */
-    double r[FLATMPC_NZ];               /* (q,)  scratch: R^{-1} d[0:q]                     */
+    flatmpc_real J[FLATMPC_NZ * FLATMPC_NZ];  /* (n, n) column-major, J' Hmu J = I               */
+    flatmpc_real R[FLATMPC_NZ * FLATMPC_NZ];  /* (n, n) column-major, leading (q, q) upper triang. */
+    flatmpc_real z[FLATMPC_NZ];               /* (n,)  current primal point                       */
+    flatmpc_real u[FLATMPC_NZ];               /* (q,)  multipliers of the active constraints >= 0 */
+    flatmpc_real d[FLATMPC_NZ];               /* (n,)  scratch: J' a_p                            */
+    flatmpc_real r[FLATMPC_NZ];               /* (q,)  scratch: R^{-1} d[0:q]                     */
     int active[FLATMPC_NZ];             /* (q,)  indices of the active constraints          */
-    double violation[FLATMPC_NC];       /* (m,)  scratch: A z - b                           */
+    flatmpc_real block_min_b[FLATMPC_NC / 8 + FLATMPC_ROW_GROUPS]; /* min of b per scan block */
     unsigned char is_active[FLATMPC_NC];/* (m,)  membership flags of the active set         */
     int q;                              /* number of active constraints                     */
     int iterations;                     /* add/drop steps of the last solve                 */
 } flatmpc_qp;
 
-/* J <- Lc^{-T} for Hmu = Lc Lc' ((n, n) row-major, symmetric). Returns 0, or -1 if Hmu is not
- * numerically positive definite. Uses qp->R as scratch (Hmu may be qp->R itself). */
-int flatmpc_qp_factor(flatmpc_qp *qp, const double *Hmu);
+/* Per-block minima of b for the pruned scan of the most violated row: call once whenever b
+ * changes, before the functions below. */
+void flatmpc_qp_prepare(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b);
 
 /* x' y for vectors of length len (four partial sums: vectorises without -ffast-math) */
-double flatmpc_dot(const double *x, const double *y, int len);
+flatmpc_real flatmpc_dot(const flatmpc_real *x, const flatmpc_real *y, int len);
 
 /* a_i' z for row i of A */
-double flatmpc_row_dot(const flatmpc_rows *A, int i, const double *z);
+flatmpc_real flatmpc_row_dot(const flatmpc_rows *A, int i, const flatmpc_real *z);
 
 /* Make the constraints warm (n_warm,) active (skipping linearly dependent ones) on the factor
  * in qp->J and set z, u to the equality-constrained solution on them; with drop_negative,
  * drop constraints until every multiplier is >= 0. */
-void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const double *b, const int *warm,
+void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b, const int *warm,
                       int n_warm, int drop_negative);
 
 /* Solve from the factor in qp->J; b: (m,). warm: (n_warm,) constraint indices to start from
  * (may be NULL when n_warm == 0). */
-flatmpc_qp_status flatmpc_qp_solve(flatmpc_qp *qp, const flatmpc_rows *A, const double *b,
+flatmpc_qp_status flatmpc_qp_solve(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
                                    const int *warm, int n_warm, int max_iter);
 
 /* Solve again from the active set and factor already in qp (after flatmpc_qp_start with
  * drop_negative = 0, or after z, u were moved): restores a dual-feasible start first. */
-flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const double *b,
+flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
                                     int max_iter);
 
 /* Sensitivity of the solution on the current active set to a low-rank change of the Hessian,
  * Hmu -> Hmu + delta U'U with U (k, n) row-major, k <= FLATMPC_NX: with M = J2 J2' U' (n, k),
  * Mu = R^{-1} J1' U' (q, k) and S = U M (k, k), the equality-constrained solution moves to
  *     z(delta) = z - delta M w,  u(delta) = u - delta Mu w,  w = (I + delta S)^{-1} U z.
- * (Woodbury on the KKT matrix.) Fills M (n, k), Mu (q, k), S (k, k), all row-major. */
-void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const double *U, int k, double *M, double *Mu,
-                            double *S);
+ * (Woodbury on the KKT matrix.) Fills M and Mu by columns (column r of M at M + r n, of Mu at
+ * Mu + r n: (k, n) row-major, contiguous for the updates) and S (k, k) row-major. */
+void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, flatmpc_real *M, flatmpc_real *Mu,
+                            flatmpc_real *S);
 
 /* 1 if qp->z, qp->u solve the QP on their active set: no violation above the QP
  * tolerance outside it and all multipliers >= 0; else 0. */
-int flatmpc_qp_is_optimal(flatmpc_qp *qp, const flatmpc_rows *A, const double *b);
+int flatmpc_qp_is_optimal(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b);
 
 #endif /* FLATMPC_QP_H */

@@ -8,7 +8,8 @@
  * which mu = 0 and ||L z(0)||^2 <= eps_f, or ||L z(mu)||^2 = eps_f; y(mu) = ||L z(mu)||^2 is
  * continuous and non-increasing.
  *
- * Each round solves the QP at the current mu (dual active set, flatmpc_qp.h), then, keeping its
+ * Each round solves the QP at the current mu (dual active set, flatmpc_qp.h, on the factor
+ * J(mu) = J0 (I + mu E'E)^{-1/2}, E = L J0: a rank-6 update of the offline J0), then, keeping its
  * active set, moves mu exactly: on a fixed active set the rank-6 change mu -> mu + delta gives
  *     L z(delta) = (I + delta S)^{-1} L z,   S = L J2 J2' L'   (6, 6)
  * so with S = V diag(lam) V', c = V' L z:  y(delta) = sum_i c_i^2 / (1 + delta lam_i)^2, a
@@ -20,9 +21,15 @@
  * Warm start (along a trajectory): the last optimal active set, shifted one stage, is put on
  * the offline mu = 0 factor and moved exactly to its mu as above, with no QP iteration and no
  * factorisation; if that point passes the KKT test it is the answer, otherwise the search
- * resumes from it at mu = 0. Whatever path is taken, verify() checks the returned point
+ * resumes from it at mu = 0. A cold start begins on the active set of the Z rows alone
+ * (z_guess: the QP reduced to x*_0, 6 dimensions), which spares the full QP the walk along the
+ * many facets of Z. Whatever path is taken, verify() checks the returned point
  * against the problem data before it is reported optimal.
  */
+#ifndef FLATMPC_NO_TIMER
+#define _POSIX_C_SOURCE 199309L /* clock_gettime for the C-side timer (sol->c_time_us) */
+#include <time.h>
+#endif
 #include "flatmpc_solver.h"
 
 #include <math.h>
@@ -42,21 +49,67 @@
 #ifndef FLATMPC_MU_MAX_EVALS
 #define FLATMPC_MU_MAX_EVALS 40             /* QPs per solve in the search on mu        */
 #endif
-#define MU_MAX_FACTOR 1e8            /* mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE       */
-#define ELLIPSOID_TOL 1e-11          /* |y - eps_f| <= tol * eps_f ends the search      */
-#define SECULAR_MAX_ITER 100         /* Newton steps of the 6-dimensional secular eq.   */
-#define JACOBI_SWEEPS 30             /* sweeps of the 6 x 6 eigen-decomposition         */
-/* Tolerances of the final check (override with -D like the limits above) */
+/* The caller's budget (flatmpc_set_budget) is counted in active-set steps; each QP solve (the
+ * rank-6 factor of H + mu L'L, the warm re-start on the carried active set, the rank-6 move and
+ * the KKT test) is charged as FLATMPC_QP_SOLVE_COST steps (flatmpc_solver.h): on the Cortex-M4
+ * (make embedded, float, -O3) a step costs about 19 k instructions and a QP solve beyond them
+ * about 420 k, and with 24 no solve of the embedded report spent more than 20 k instructions
+ * per charged step. */
+#define Z_GUESS_MAX_STEPS 60 /* add/drop steps of the 6-dimensional guess (z_guess)         */
+#define SECULAR_MAX_ITER 100 /* Newton steps of the 6-dimensional secular eq.              */
+#define JACOBI_SWEEPS 30     /* sweeps of the 6 x 6 eigen-decomposition                    */
+/* Tolerances per precision (eps = 2.2e-16 double, 1.2e-7 float).
+ * MU_MAX_FACTOR: mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE, beyond which the ellipsoid counts
+ *   as unreachable (infeasible). H + mu L'L has a condition number growing like mu / scale;
+ *   in float a factor of it keeps about -log10(eps * mu / scale) digits, none left
+ *   at 1e7, so the float cap is 1e5 (2 digits at worst, refined by the final check); double
+ *   keeps 8 digits at 1e8.
+ * ELLIPSOID_TOL: |y - eps_f| <= tol eps_f ends the search (y = ||L z||^2: ~100 eps).
+ * SECULAR_TOL, SECULAR_STEP_TOL: the 6-dimensional root of y(delta) = eps_f, a few eps.
+ * JACOBI_OFF_TOL: off-diagonal mass (squared) relative to the diagonal, (~10 eps)^2.
+ * Final check (override with -DFLATMPC_CHECK_PRIMAL_TOL=... / -DFLATMPC_CHECK_DUAL_TOL=...):
+ *   primal violation as a distance (m, m/s, m/s^2) and relative dual residuals; in float the
+ *   rounding of A z - b alone is ~1e-6 for |z| ~ 10, the rank-6 move of z loses a further
+ *   digit or two, so 1e-4 (0.1 mm) against 1e-8 in double. */
+#ifdef FLATMPC_SINGLE
+#define Z_GUESS_TOL FLATMPC_R(1e-6)
+#define Z_GUESS_DEPENDENT_TOL FLATMPC_R(1e-7)
+#define MU_MAX_FACTOR FLATMPC_R(1e5)
+#define ELLIPSOID_TOL FLATMPC_R(1e-5)
+#define SECULAR_TOL FLATMPC_R(1e-6)
+#define SECULAR_STEP_TOL FLATMPC_R(1e-7)
+#define JACOBI_OFF_TOL FLATMPC_R(1e-12)
 #ifndef FLATMPC_CHECK_PRIMAL_TOL
-#define FLATMPC_CHECK_PRIMAL_TOL 1e-8 /* violation (distance) allowed                  */
+#define FLATMPC_CHECK_PRIMAL_TOL 1e-4
 #endif
 #ifndef FLATMPC_CHECK_DUAL_TOL
-#define FLATMPC_CHECK_DUAL_TOL 1e-8   /* relative stationarity and complementarity     */
+#define FLATMPC_CHECK_DUAL_TOL 1e-4
+#endif
+#else
+#define Z_GUESS_TOL FLATMPC_R(1e-11)
+#define Z_GUESS_DEPENDENT_TOL FLATMPC_R(1e-12)
+#define MU_MAX_FACTOR FLATMPC_R(1e8)
+#define ELLIPSOID_TOL FLATMPC_R(1e-11)
+#define SECULAR_TOL FLATMPC_R(1e-14)
+#define SECULAR_STEP_TOL FLATMPC_R(1e-15)
+#define JACOBI_OFF_TOL FLATMPC_R(1e-28)
+#ifndef FLATMPC_CHECK_PRIMAL_TOL
+#define FLATMPC_CHECK_PRIMAL_TOL 1e-8
+#endif
+#ifndef FLATMPC_CHECK_DUAL_TOL
+#define FLATMPC_CHECK_DUAL_TOL 1e-8
+#endif
 #endif
 
 static const flatmpc_rows A_ROWS = {flatmpc_A_start, flatmpc_A_col, flatmpc_A_val, flatmpc_A_group};
 
 size_t flatmpc_workspace_bytes(void) { return sizeof(flatmpc_workspace); }
+
+size_t flatmpc_real_bytes(void) { return sizeof(flatmpc_real); }
+
+size_t flatmpc_solution_bytes(void) { return sizeof(flatmpc_solution); }
+
+const char *flatmpc_solver_kind(void) { return FLATMPC_SOLVER_KIND; }
 
 const char *flatmpc_fingerprint(void) { return FLATMPC_FINGERPRINT; }
 
@@ -75,34 +128,70 @@ int flatmpc_dim(int which) {
 
 void flatmpc_init(flatmpc_workspace *ws) { memset(ws, 0, sizeof(*ws)); }
 
+void flatmpc_set_budget(flatmpc_workspace *ws, int steps) { ws->budget = steps > 0 ? steps : 0; }
+
+/* Active-set steps the next QP may take within the budget, or 0 if the budget cannot pay for
+ * another QP solve. */
+static int qp_allowance(const flatmpc_workspace *ws) {
+    if (ws->budget == 0) return FLATMPC_QP_MAX_ITER;
+    const int left = ws->budget - ws->spent - FLATMPC_QP_SOLVE_COST;
+    if (left <= 0) return 0;
+    return left < FLATMPC_QP_MAX_ITER ? left : FLATMPC_QP_MAX_ITER;
+}
+
 /* Lz <- L z (6,), g <- L' L z (n,) */
-static void ellipsoid_terms(flatmpc_workspace *ws, const double *z) {
+static void ellipsoid_terms(flatmpc_workspace *ws, const flatmpc_real *z) {
     for (int k = 0; k < NX; ++k) ws->Lz[k] = flatmpc_dot(flatmpc_L + k * NZ, z, NZ);
     for (int i = 0; i < NZ; ++i) {
-        double s = 0.0;
+        flatmpc_real s = FLATMPC_R(0.0);
         for (int k = 0; k < NX; ++k) s += flatmpc_L[k * NZ + i] * ws->Lz[k];
         ws->g[i] = s;
+    }
+}
+
+/* J <- a factor of H + mu L'L (J' (H + mu L'L) J = I, column-major): J0 (I + mu E'E)^{-1/2}
+ * for E = L J0, the rank-6 update of the offline J0 in flatmpc_data.h (6 n^2 multiply-adds,
+ * no Cholesky). d_k = ((1 + mu s_k)^{-1/2} - 1) / s_k = -mu / (r (1 + r)), r = sqrt(1 + mu s_k),
+ * has no cancellation. */
+static void factor_at(flatmpc_real *J, flatmpc_real mu) {
+    flatmpc_real d[NX];
+    for (int k = 0; k < NX; ++k) {
+        const flatmpc_real r = flatmpc_sqrt(FLATMPC_R(1.0) + mu * flatmpc_J_s[k]);
+        d[k] = -mu / (r * (FLATMPC_R(1.0) + r));
+    }
+    for (int j = 0; j < NZ; ++j) {
+        flatmpc_real c[NX], *Jj = J + (size_t)j * NZ;
+        const flatmpc_real *J0j = flatmpc_J0 + (size_t)j * NZ;
+        for (int k = 0; k < NX; ++k) c[k] = d[k] * flatmpc_J_G[k * NZ + j];
+        for (int i = 0; i < NZ; ++i) {
+            flatmpc_real v = J0j[i];
+            for (int k = 0; k < NX; ++k) v += c[k] * flatmpc_J_F[k * NZ + i];
+            Jj[i] = v;
+        }
     }
 }
 
 /* Solve the QP at mu, warm-started from ws->search_active (or, with resume, from the active
  * set and factor already in ws->qp); on success store the new active set in
  * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. */
-static flatmpc_qp_status solve_at(flatmpc_workspace *ws, double mu, int resume, double *y) {
+static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, int resume, flatmpc_real *y) {
     flatmpc_qp *qp = &ws->qp;
+    const int max_iter = qp_allowance(ws);
+    qp->iterations = 0;
+    if (max_iter == 0) return FLATMPC_QP_ITERATION_LIMIT;
+    ws->spent += FLATMPC_QP_SOLVE_COST;
     if (resume) {
         /* factor and active set left by predict() at mu = 0 */
-    } else if (mu == 0.0) {
+    } else if (mu == FLATMPC_R(0.0)) {
         memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
     } else {
-        double *Hmu = qp->R; /* scratch: flatmpc_qp_factor factors it in place */
-        for (int i = 0; i < NZ * NZ; ++i) Hmu[i] = flatmpc_H[i] + mu * flatmpc_LtL[i];
-        if (flatmpc_qp_factor(qp, Hmu) != 0) return FLATMPC_QP_NOT_CONVEX;
+        factor_at(qp->J, mu);
     }
     const flatmpc_qp_status st =
-        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, FLATMPC_QP_MAX_ITER)
+        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter)
                : flatmpc_qp_solve(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active,
-                                  FLATMPC_QP_MAX_ITER);
+                                  max_iter);
+    ws->spent += qp->iterations;
     if (st != FLATMPC_QP_OPTIMAL) return st;
     memcpy(ws->search_active, qp->active, sizeof(int) * (size_t)qp->q);
     ws->n_search_active = qp->q;
@@ -112,80 +201,80 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, double mu, int resume, 
 }
 
 /* S = V diag(lam) V' for the symmetric (6, 6) S (destroyed), cyclic Jacobi; V row-major. */
-static void eig_sym(double S[NX][NX], double V[NX][NX], double lam[NX]) {
+static void eig_sym(flatmpc_real S[NX][NX], flatmpc_real V[NX][NX], flatmpc_real lam[NX]) {
     for (int i = 0; i < NX; ++i)
-        for (int j = 0; j < NX; ++j) V[i][j] = i == j ? 1.0 : 0.0;
+        for (int j = 0; j < NX; ++j) V[i][j] = i == j ? FLATMPC_R(1.0) : FLATMPC_R(0.0);
     for (int sweep = 0; sweep < JACOBI_SWEEPS; ++sweep) {
-        double off = 0.0, diag = 0.0;
+        flatmpc_real off = FLATMPC_R(0.0), diag = FLATMPC_R(0.0);
         for (int p = 0; p < NX; ++p) {
             diag += S[p][p] * S[p][p];
             for (int q = p + 1; q < NX; ++q) off += S[p][q] * S[p][q];
         }
-        if (off <= 1e-28 * diag) break; /* off-diagonal below 1e-14 relative */
+        if (off <= JACOBI_OFF_TOL * diag) break;
         for (int p = 0; p < NX; ++p) {
             for (int q = p + 1; q < NX; ++q) {
-                if (S[p][q] == 0.0) continue;
-                const double theta = (S[q][q] - S[p][p]) / (2.0 * S[p][q]);
-                const double t = (theta >= 0.0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
-                const double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+                if (S[p][q] == FLATMPC_R(0.0)) continue;
+                const flatmpc_real theta = (S[q][q] - S[p][p]) / (FLATMPC_R(2.0) * S[p][q]);
+                const flatmpc_real t = (theta >= FLATMPC_R(0.0) ? FLATMPC_R(1.0) : -FLATMPC_R(1.0)) / (flatmpc_fabs(theta) + flatmpc_sqrt(theta * theta + FLATMPC_R(1.0)));
+                const flatmpc_real c = FLATMPC_R(1.0) / flatmpc_sqrt(t * t + FLATMPC_R(1.0)), s = t * c;
                 for (int k = 0; k < NX; ++k) { /* S <- S G, then G' S */
-                    const double skp = S[k][p], skq = S[k][q];
+                    const flatmpc_real skp = S[k][p], skq = S[k][q];
                     S[k][p] = c * skp - s * skq;
                     S[k][q] = s * skp + c * skq;
                 }
                 for (int k = 0; k < NX; ++k) {
-                    const double spk = S[p][k], sqk = S[q][k];
+                    const flatmpc_real spk = S[p][k], sqk = S[q][k];
                     S[p][k] = c * spk - s * sqk;
                     S[q][k] = s * spk + c * sqk;
                 }
                 for (int k = 0; k < NX; ++k) {
-                    const double vkp = V[k][p], vkq = V[k][q];
+                    const flatmpc_real vkp = V[k][p], vkq = V[k][q];
                     V[k][p] = c * vkp - s * vkq;
                     V[k][q] = s * vkp + c * vkq;
                 }
             }
         }
     }
-    for (int i = 0; i < NX; ++i) lam[i] = fmax(S[i][i], 0.0);
+    for (int i = 0; i < NX; ++i) lam[i] = flatmpc_max(FLATMPC_R(0.0), S[i][i]);
 }
 
 /* y(delta) = sum_i a_i / (1 + delta lam_i)^2 and its derivative */
-static double secular(const double a[NX], const double lam[NX], double delta, double *dy) {
-    double y = 0.0;
-    *dy = 0.0;
+static flatmpc_real secular(const flatmpc_real a[NX], const flatmpc_real lam[NX], flatmpc_real delta, flatmpc_real *dy) {
+    flatmpc_real y = FLATMPC_R(0.0);
+    *dy = FLATMPC_R(0.0);
     for (int i = 0; i < NX; ++i) {
-        const double r = 1.0 / (1.0 + delta * lam[i]);
+        const flatmpc_real r = FLATMPC_R(1.0) / (FLATMPC_R(1.0) + delta * lam[i]);
         y += a[i] * r * r;
-        *dy -= 2.0 * a[i] * lam[i] * r * r * r;
+        *dy -= FLATMPC_R(2.0) * a[i] * lam[i] * r * r * r;
     }
     return y;
 }
 
 /* Root delta >= -mu0 of y(delta) = eps_f, or delta = -mu0 if y(-mu0) <= eps_f already (the
  * ellipsoid is inactive on this active set). Returns -1 if y cannot reach eps_f here. */
-static int secular_root(const double a[NX], const double lam[NX], double eps_f, double mu0,
-                        double *delta) {
-    double lam_max = 0.0, y_inf = 0.0, dy;
-    for (int i = 0; i < NX; ++i) lam_max = fmax(lam_max, lam[i]);
+static int secular_root(const flatmpc_real a[NX], const flatmpc_real lam[NX], flatmpc_real eps_f, flatmpc_real mu0,
+                        flatmpc_real *delta) {
+    flatmpc_real lam_max = FLATMPC_R(0.0), y_inf = FLATMPC_R(0.0), dy;
+    for (int i = 0; i < NX; ++i) lam_max = flatmpc_max(lam_max, lam[i]);
     for (int i = 0; i < NX; ++i)
-        if (lam[i] <= 1e-14 * lam_max) y_inf += a[i];
-    if (y_inf >= eps_f || lam_max <= 0.0) return -1;
-    double lo = -mu0, hi = INFINITY; /* y(lo) > eps_f > y(hi) */
+        if (lam[i] <= SECULAR_TOL * lam_max) y_inf += a[i];
+    if (y_inf >= eps_f || lam_max <= FLATMPC_R(0.0)) return -1;
+    flatmpc_real lo = -mu0, hi = INFINITY; /* y(lo) > eps_f > y(hi) */
     if (secular(a, lam, lo, &dy) <= eps_f) {
         *delta = lo;
         return 0;
     }
-    double d = 0.0;
-    if (secular(a, lam, 0.0, &dy) <= eps_f) d = lo;
+    flatmpc_real d = FLATMPC_R(0.0);
+    if (secular(a, lam, FLATMPC_R(0.0), &dy) <= eps_f) d = lo;
     for (int it = 0; it < SECULAR_MAX_ITER; ++it) {
-        const double y = secular(a, lam, d, &dy);
-        if (fabs(y - eps_f) <= 1e-14 * eps_f) break;
+        const flatmpc_real y = secular(a, lam, d, &dy);
+        if (flatmpc_fabs(y - eps_f) <= SECULAR_TOL * eps_f) break;
         if (y > eps_f) lo = d;
         else hi = d;
         /* Newton on psi = y^{-1/2} - eps_f^{-1/2} (nearly linear in delta) */
-        double next = d - (1.0 / sqrt(y) - 1.0 / sqrt(eps_f)) / (-0.5 * dy / (y * sqrt(y)));
-        if (!(next > lo && next < hi)) next = isinf(hi) ? 2.0 * fmax(d, 0.0) + 1.0 / lam_max : 0.5 * (lo + hi);
-        if (fabs(next - d) <= 1e-15 * fabs(d)) break;
+        flatmpc_real next = d - (FLATMPC_R(1.0) / flatmpc_sqrt(y) - FLATMPC_R(1.0) / flatmpc_sqrt(eps_f)) / (-FLATMPC_R(0.5) * dy / (y * flatmpc_sqrt(y)));
+        if (!(next > lo && next < hi)) next = isinf(hi) ? FLATMPC_R(2.0) * flatmpc_max(FLATMPC_R(0.0), d) + FLATMPC_R(1.0) / lam_max : FLATMPC_R(0.5) * (lo + hi);
+        if (flatmpc_fabs(next - d) <= SECULAR_STEP_TOL * flatmpc_fabs(d)) break;
         d = next;
     }
     *delta = d;
@@ -194,24 +283,27 @@ static int secular_root(const double a[NX], const double lam[NX], double eps_f, 
 
 /* Move the QP solution at mu0 along its active set to the mu where ||L z||^2 = eps_f (or to
  * mu = 0); returns that mu in *mu_next, or -1 if no such mu exists on this active set. */
-static int parametric_step(flatmpc_workspace *ws, double eps_f, double mu0, double *mu_next) {
+static int parametric_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu0, flatmpc_real *mu_next) {
     flatmpc_qp *qp = &ws->qp;
-    double S[NX][NX], V[NX][NX], lam[NX], c[NX], a[NX], w[NX], delta;
+    flatmpc_real S[NX][NX], V[NX][NX], lam[NX], c[NX], a[NX], w[NX], delta;
     flatmpc_qp_sensitivity(qp, flatmpc_L, NX, ws->M, ws->Mu, &S[0][0]);
     eig_sym(S, V, lam);
     for (int i = 0; i < NX; ++i) {
-        c[i] = 0.0;
+        c[i] = FLATMPC_R(0.0);
         for (int k = 0; k < NX; ++k) c[i] += V[k][i] * ws->Lz[k];
         a[i] = c[i] * c[i];
     }
     if (secular_root(a, lam, eps_f, mu0, &delta) != 0) return -1;
     for (int k = 0; k < NX; ++k) { /* w = (I + delta S)^{-1} L z */
-        w[k] = 0.0;
-        for (int i = 0; i < NX; ++i) w[k] += V[k][i] * c[i] / (1.0 + delta * lam[i]);
+        w[k] = FLATMPC_R(0.0);
+        for (int i = 0; i < NX; ++i) w[k] += V[k][i] * c[i] / (FLATMPC_R(1.0) + delta * lam[i]);
     }
-    for (int i = 0; i < NZ; ++i) qp->z[i] -= delta * flatmpc_dot(ws->M + i * NX, w, NX);
-    for (int i = 0; i < qp->q; ++i) qp->u[i] -= delta * flatmpc_dot(ws->Mu + i * NX, w, NX);
-    *mu_next = delta == -mu0 ? 0.0 : mu0 + delta;
+    for (int k = 0; k < NX; ++k) { /* z -= delta M w, u -= delta Mu w (M, Mu by columns) */
+        const flatmpc_real c = delta * w[k];
+        for (int i = 0; i < NZ; ++i) qp->z[i] -= c * ws->M[k * NZ + i];
+        for (int i = 0; i < qp->q; ++i) qp->u[i] -= c * ws->Mu[k * NZ + i];
+    }
+    *mu_next = delta == -mu0 ? FLATMPC_R(0.0) : mu0 + delta;
     return 0;
 }
 
@@ -228,33 +320,33 @@ static int status_of_qp(flatmpc_qp_status st) {
  * factorisation) and move it exactly to the mu where it meets the ellipsoid (or keep mu = 0).
  * If that point satisfies the KKT conditions it is the optimum: returns 1. Otherwise the
  * factor and active set stay in ws->qp for search_mu to resume from at mu = 0. */
-static int predict(flatmpc_workspace *ws, double eps_f, flatmpc_solution *sol) {
+static int predict(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *sol) {
     flatmpc_qp *qp = &ws->qp;
-    double mu = 0.0;
+    flatmpc_real mu = FLATMPC_R(0.0);
     if (ws->n_search_active > 0) memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
     flatmpc_qp_start(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active, 0);
     ellipsoid_terms(ws, qp->z);
-    if (flatmpc_dot(ws->Lz, ws->Lz, NX) > eps_f && parametric_step(ws, eps_f, 0.0, &mu) != 0) return 0;
+    if (flatmpc_dot(ws->Lz, ws->Lz, NX) > eps_f && parametric_step(ws, eps_f, FLATMPC_R(0.0), &mu) != 0) return 0;
     if (!flatmpc_qp_is_optimal(qp, &A_ROWS, ws->b)) return 0;
     sol->mu = mu;
     return 1;
 }
 
 /* The search on mu (see the file comment). Leaves the optimal point in ws->qp, mu in sol. */
-static int search_mu(flatmpc_workspace *ws, double eps_f, double mu, int resume,
+static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu, int resume,
                      flatmpc_solution *sol) {
-    const double mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
-    double lo = 0.0, hi = INFINITY; /* y(lo) > eps_f once lo_known; y(hi) < eps_f */
+    const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
+    flatmpc_real lo = FLATMPC_R(0.0), hi = INFINITY; /* y(lo) > eps_f once lo_known; y(hi) < eps_f */
     int lo_known = 0;
     for (sol->qp_solves = 0; sol->qp_solves < FLATMPC_MU_MAX_EVALS;) {
-        double y = 0.0;
+        flatmpc_real y = FLATMPC_R(0.0);
         const flatmpc_qp_status st = solve_at(ws, mu, resume && sol->qp_solves == 0, &y);
         sol->qp_solves += 1;
         sol->iterations += ws->qp.iterations;
         if (st != FLATMPC_QP_OPTIMAL) return status_of_qp(st);
         sol->mu = mu;
-        if (mu == 0.0 && y <= eps_f) return FLATMPC_OPTIMAL;
-        if (mu > 0.0 && fabs(y - eps_f) <= ELLIPSOID_TOL * eps_f) return FLATMPC_OPTIMAL;
+        if (mu == FLATMPC_R(0.0) && y <= eps_f) return FLATMPC_OPTIMAL;
+        if (mu > FLATMPC_R(0.0) && flatmpc_fabs(y - eps_f) <= ELLIPSOID_TOL * eps_f) return FLATMPC_OPTIMAL;
         if (y > eps_f) {
             lo = mu;
             lo_known = 1;
@@ -262,14 +354,14 @@ static int search_mu(flatmpc_workspace *ws, double eps_f, double mu, int resume,
         } else {
             hi = mu;
         }
-        double next = NAN;
+        flatmpc_real next = NAN;
         if (parametric_step(ws, eps_f, mu, &next) == 0 &&
             flatmpc_qp_is_optimal(&ws->qp, &A_ROWS, ws->b)) {
             sol->mu = next; /* KKT of the QP at next on the same active set: the optimum */
             return FLATMPC_OPTIMAL;
         }
-        const int next_ok = (next > lo && next < hi) || (next == 0.0 && !lo_known);
-        if (!next_ok) next = isinf(hi) ? mu_max : 0.5 * (lo + hi);
+        const int next_ok = (next > lo && next < hi) || (next == FLATMPC_R(0.0) && !lo_known);
+        if (!next_ok) next = isinf(hi) ? mu_max : FLATMPC_R(0.5) * (lo + hi);
         if (isinf(hi) && next > mu_max) next = mu_max;
         if (next == mu) return FLATMPC_OPTIMAL; /* bracket collapsed at a kink; verified later */
         mu = next;
@@ -280,67 +372,212 @@ static int search_mu(flatmpc_workspace *ws, double eps_f, double mu, int resume,
 /* Independent check of the returned point against the original data; fills the residuals
  * and returns FLATMPC_OPTIMAL only if primal feasibility (with the ellipsoid), stationarity,
  * dual feasibility and complementarity all hold. */
-static int verify(flatmpc_workspace *ws, double eps_f, flatmpc_solution *sol) {
+static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *sol) {
     const flatmpc_qp *qp = &ws->qp;
-    const double *z = qp->z;
-    double primal = 0.0, complementarity = 0.0;
+    const flatmpc_real *z = qp->z;
+    flatmpc_real primal = FLATMPC_R(0.0), complementarity = FLATMPC_R(0.0);
     for (int i = 0; i < NC; ++i) {
-        const double v = flatmpc_row_dot(&A_ROWS, i, z) - ws->b[i];
-        primal = fmax(primal, v);
+        const flatmpc_real v = flatmpc_row_dot(&A_ROWS, i, z) - ws->b[i];
+        primal = flatmpc_max(primal, v);
     }
     ellipsoid_terms(ws, z);
-    const double y = flatmpc_dot(ws->Lz, ws->Lz, NX);
-    primal = fmax(primal, sqrt(y) - sqrt(eps_f));
-    complementarity = sol->mu * fabs(y - eps_f) / eps_f;
+    const flatmpc_real y = flatmpc_dot(ws->Lz, ws->Lz, NX);
+    primal = flatmpc_max(primal, flatmpc_sqrt(y) - flatmpc_sqrt(eps_f));
+    /* the ellipsoid's complementarity as its relative gap, weighted by mu / (mu + scale) (at
+     * most 1): mu |y - eps_f| / eps_f itself grows with mu, and a float y carries only ~1e-6 */
+    complementarity = sol->mu / (sol->mu + FLATMPC_MU_SCALE) * flatmpc_fabs(y - eps_f) / eps_f;
 
     /* stationarity: H z + A_W' u + mu L'L z, relative to the largest of its terms */
-    double grad[NZ], scale = 1.0, dual = 0.0;
+    flatmpc_real grad[NZ], scale = FLATMPC_R(1.0), dual = FLATMPC_R(0.0);
     for (int i = 0; i < NZ; ++i) {
         grad[i] = flatmpc_dot(flatmpc_H + i * NZ, z, NZ) + sol->mu * ws->g[i];
-        scale = fmax(scale, fabs(grad[i]));
+        scale = flatmpc_max(scale, flatmpc_fabs(grad[i]));
     }
     for (int k = 0; k < qp->q; ++k) {
         const int idx = qp->active[k];
-        if (qp->u[k] < 0.0) dual = fmax(dual, -qp->u[k]);
-        const double s = flatmpc_row_dot(&A_ROWS, idx, z) - ws->b[idx];
-        complementarity = fmax(complementarity, fabs(s) * qp->u[k] / scale);
+        if (qp->u[k] < FLATMPC_R(0.0)) dual = flatmpc_max(dual, -qp->u[k]);
+        const flatmpc_real s = flatmpc_row_dot(&A_ROWS, idx, z) - ws->b[idx];
+        complementarity = flatmpc_max(complementarity, flatmpc_fabs(s) * qp->u[k] / scale);
         const int g = flatmpc_A_group[idx], r0 = flatmpc_A_start[g];
         const int rows = flatmpc_A_start[g + 1] - r0;
         for (int e = 0; e < FLATMPC_ROW_NNZ; ++e)
             grad[flatmpc_A_col[g * FLATMPC_ROW_NNZ + e]] +=
                 qp->u[k] * flatmpc_A_val[FLATMPC_ROW_NNZ * r0 + e * rows + (idx - r0)];
     }
-    for (int i = 0; i < NZ; ++i) dual = fmax(dual, fabs(grad[i]) / scale);
+    for (int i = 0; i < NZ; ++i) dual = flatmpc_max(dual, flatmpc_fabs(grad[i]) / scale);
 
     sol->primal_residual = primal;
     sol->dual_residual = dual;
-    sol->objective = 0.0;
-    for (int i = 0; i < NZ; ++i) sol->objective += 0.5 * z[i] * flatmpc_dot(flatmpc_H + i * NZ, z, NZ);
-    const int ok = primal <= FLATMPC_CHECK_PRIMAL_TOL && dual <= FLATMPC_CHECK_DUAL_TOL &&
-                   complementarity <= FLATMPC_CHECK_DUAL_TOL && isfinite(sol->objective);
+    sol->objective = FLATMPC_R(0.0);
+    for (int i = 0; i < NZ; ++i) sol->objective += FLATMPC_R(0.5) * z[i] * flatmpc_dot(flatmpc_H + i * NZ, z, NZ);
+    const flatmpc_real primal_tol = FLATMPC_R(FLATMPC_CHECK_PRIMAL_TOL);
+    const flatmpc_real dual_tol = FLATMPC_R(FLATMPC_CHECK_DUAL_TOL);
+    const int ok = primal <= primal_tol && dual <= dual_tol && complementarity <= dual_tol && isfinite(sol->objective);
     return ok ? FLATMPC_OPTIMAL : FLATMPC_NUMERICAL_FAILURE;
 }
 
-int flatmpc_solve(flatmpc_workspace *ws, const double *x_tilde, const double *vstar_rhs,
-                  double eps_f, int warm, flatmpc_solution *sol) {
-    memset(sol, 0, sizeof(*sol));
+/* The fast exit: z = 0 is the exact optimum iff b >= 0 on every row, i.e. x~ in Z (eq. 23b, the
+ * Z rows alone: b_i = Z_b_i + a_i . x~ with the unit rows a_i of A, which touch x*_0 only) and
+ * 0 in V* (vstar_rhs >= 0, eq. 23c); the ellipsoid holds at 0 and the KKT conditions hold with
+ * every multiplier 0 (H z = 0). Along closed-loop trajectories this is the common step. */
+static int origin_is_optimal(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs) {
+    for (int i = 0; i < FLATMPC_NV_ROWS; ++i)
+        if (!(vstar_rhs[i] >= FLATMPC_R(0.0))) return 0;
+    /* group by group (flatmpc_rows layout, as flatmpc_row_dot); the columns of a Z row are < NX,
+     * so x~ stands in for z */
+    for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
+        const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
+        const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
+        for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
+            const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0 + r;
+            flatmpc_real s = flatmpc_Z_b[r0 + r];
+            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows] * x_tilde[col[k]];
+            if (s < FLATMPC_R(0.0)) return 0;
+        }
+    }
+    return 1;
+}
+
+/* the exact answer at z = 0: everything zero. Its active set is empty, so the next warm start
+ * is a cold one (and must not reuse ws->qp, whose factor may belong to an earlier mu). */
+static int origin_solution(flatmpc_workspace *ws, flatmpc_solution *sol) {
+    ws->has_warm = 0;
+    sol->status = FLATMPC_OPTIMAL; /* memset by flatmpc_solve: z, plan, objective, mu are 0 */
+    return sol->status;
+}
+
+#ifndef FLATMPC_NO_COLD_GUESS /* the cold-start guess (left out on a flash-limited target) */
+/* y <- K^{-1} c for the Gram matrix K = Gw' Gw (q, q) of the reduced Z rows active[0:q]
+ * (flatmpc_Z_g); Gw has full column rank (rows are added only when independent). */
+static void gram_solve(const int *active, int q, const flatmpc_real *c, flatmpc_real *y) {
+    flatmpc_real K[NX][NX];
+    for (int i = 0; i < q; ++i) {
+        for (int j = 0; j <= i; ++j) {
+            flatmpc_real s = flatmpc_dot(flatmpc_Z_g + active[i] * NX, flatmpc_Z_g + active[j] * NX, NX);
+            for (int k = 0; k < j; ++k) s -= K[i][k] * K[j][k];
+            K[i][j] = i == j ? flatmpc_sqrt(flatmpc_max(s, FLATMPC_R(0.0))) : s / K[j][j];
+        }
+    }
+    for (int i = 0; i < q; ++i) { /* K = C C': forward, then backward substitution */
+        flatmpc_real s = c[i];
+        for (int k = 0; k < i; ++k) s -= K[i][k] * y[k];
+        y[i] = s / K[i][i];
+    }
+    for (int i = q - 1; i >= 0; --i) {
+        flatmpc_real s = y[i];
+        for (int k = i + 1; k < q; ++k) s -= K[k][i] * y[k];
+        y[i] = s / K[i][i];
+    }
+}
+
+/* The Z row (outside active[0:q]) with the largest violation g_i' y - b_i = a_i' x - b_i
+ * (x = C^{-T} y) as a distance in y, or -1 if none exceeds Z_GUESS_TOL; *slack <- its violation.
+ * Reads the unit rows group by group (flatmpc_rows layout, as origin_is_optimal). */
+static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q,
+                           flatmpc_real *slack) {
+    flatmpc_real x[NX];
+    for (int i = 0; i < NX; ++i) x[i] = flatmpc_dot(flatmpc_Z_CinvT + i * NX, y, NX);
+    int p = -1;
+    flatmpc_real worst = Z_GUESS_TOL;
+    for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
+        const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
+        const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
+        const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0;
+        flatmpc_real xg[FLATMPC_ROW_NNZ];
+        for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) xg[k] = x[col[k]];
+        for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
+            flatmpc_real s = -b[r0 + r];
+            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows + r] * xg[k];
+            if (s * flatmpc_Z_ginv[r0 + r] <= worst) continue;
+            int in_active = 0;
+            for (int k = 0; k < q; ++k) in_active |= active[k] == r0 + r;
+            if (in_active) continue;
+            worst = s * flatmpc_Z_ginv[r0 + r];
+            *slack = s;
+            p = r0 + r;
+        }
+    }
+    return p;
+}
+
+/* The active-set guess of a cold start. With the Z rows alone (eq. 23b) the QP reduces to
+ * x*_0: min 0.5 x' P0 x s.t. a_i' x <= b_i, and in y = C' x (P0 = C C') to the projection of
+ * 0 onto {g_i' y <= b_i} (flatmpc_data.h). The dual active-set method in these 6 dimensions
+ * (Gram matrix refactored at each step, q <= 6) finds its active set for a few hundred flops
+ * per step, where the full QP walks the same facets of Z on its (n, n) factor. Writes the
+ * active rows into active and returns their number: only a start, the full QP decides. */
+static int z_guess(const flatmpc_real *b, int *active) {
+    flatmpc_real y[NX] = {FLATMPC_R(0.0)}, u[NX], r[NX], c[NX], dz[NX];
+    int q = 0;
+    for (int step = 0; step < Z_GUESS_MAX_STEPS;) {
+        flatmpc_real slack;
+        const int p = z_most_violated(b, y, active, q, &slack);
+        if (p < 0) return q;
+        const flatmpc_real *gp = flatmpc_Z_g + p * NX;
+        flatmpc_real up = FLATMPC_R(0.0);
+        for (; step < Z_GUESS_MAX_STEPS; ++step) {
+            /* r = K^{-1} Gw' g_p (dual direction), dz = Gw r - g_p (primal, orthogonal to Gw) */
+            for (int k = 0; k < q; ++k) c[k] = flatmpc_dot(flatmpc_Z_g + active[k] * NX, gp, NX);
+            gram_solve(active, q, c, r);
+            for (int i = 0; i < NX; ++i) {
+                dz[i] = -gp[i];
+                for (int k = 0; k < q; ++k) dz[i] += r[k] * flatmpc_Z_g[active[k] * NX + i];
+            }
+            const flatmpc_real tail = flatmpc_dot(dz, dz, NX);
+            const int has_primal = tail > Z_GUESS_DEPENDENT_TOL * flatmpc_dot(gp, gp, NX);
+            const flatmpc_real t_full = has_primal ? slack / tail : INFINITY;
+            flatmpc_real t_part = INFINITY;
+            int blocking = -1;
+            for (int k = 0; k < q; ++k)
+                if (r[k] > FLATMPC_R(0.0) && u[k] / r[k] < t_part) t_part = u[k] / r[k], blocking = k;
+            if (blocking < 0 && !has_primal) return q;
+            const flatmpc_real t = t_full < t_part ? t_full : t_part;
+            for (int k = 0; k < q; ++k) u[k] -= t * r[k];
+            up += t;
+            if (has_primal) {
+                for (int i = 0; i < NX; ++i) y[i] += t * dz[i];
+                slack -= t * tail;
+            }
+            if (t_full <= t_part) {
+                active[q] = p;
+                u[q++] = up;
+                ++step;
+                break;
+            }
+            active[blocking] = active[q - 1];
+            u[blocking] = u[--q];
+        }
+    }
+    return q;
+}
+#endif
+
+static int solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
+                 flatmpc_real eps_f, int warm, flatmpc_solution *sol) {
     sol->status = FLATMPC_NUMERICAL_FAILURE;
-    if (!(eps_f > 0.0) || !isfinite(eps_f)) return sol->status;
+    if (!(eps_f > FLATMPC_R(0.0)) || !isfinite(eps_f)) return sol->status;
     for (int i = 0; i < NX; ++i)
         if (!isfinite(x_tilde[i])) return sol->status;
     for (int i = 0; i < FLATMPC_NV_ROWS; ++i)
         if (!isfinite(vstar_rhs[i])) return sol->status;
+    if (origin_is_optimal(x_tilde, vstar_rhs)) return origin_solution(ws, sol);
 
     /* b = b0 + Bp [x_tilde; vstar_rhs], exported by CasADi */
-    const double *arg[2] = {x_tilde, vstar_rhs};
-    double *res[1] = {ws->b};
+    const flatmpc_real *arg[2] = {x_tilde, vstar_rhs};
+    flatmpc_real *res[1] = {ws->b};
     if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return sol->status;
+    flatmpc_qp_prepare(&ws->qp, &A_ROWS, ws->b);
 
     /* Warm only after a solve with the ellipsoid inactive: when it was active, mu and the active
      * set moved between steps so much (measured along closed-loop runs) that the cold search,
      * which starts on the free mu = 0 factor, was faster at the tail. */
-    const int use_warm = warm && ws->has_warm && ws->warm_mu == 0.0;
-    ws->n_search_active = 0;
+    const int use_warm = warm && ws->has_warm && ws->warm_mu == FLATMPC_R(0.0);
+    ws->spent = use_warm ? FLATMPC_QP_SOLVE_COST : 0; /* the prediction costs about one QP */
+#ifndef FLATMPC_NO_COLD_GUESS
+    ws->n_search_active = use_warm ? 0 : z_guess(ws->b, ws->search_active);
+#else
+    ws->n_search_active = 0; /* cold: the full QP walks Z's facets from the empty set */
+#endif
     for (int k = 0; use_warm && k < ws->n_warm_active; ++k) {
         const int row = warm == FLATMPC_WARM_SHIFTED ? flatmpc_shift[ws->warm_active[k]]
                                                      : ws->warm_active[k];
@@ -349,9 +586,9 @@ int flatmpc_solve(flatmpc_workspace *ws, const double *x_tilde, const double *vs
     /* warm: first the prediction on the warm active set; if it fails, the search resumes from
      * its state at mu = 0 */
     if (use_warm && predict(ws, eps_f, sol)) sol->status = FLATMPC_OPTIMAL;
-    else sol->status = search_mu(ws, eps_f, 0.0, use_warm, sol);
+    else sol->status = search_mu(ws, eps_f, FLATMPC_R(0.0), use_warm, sol);
     if (sol->status == FLATMPC_OPTIMAL) sol->status = verify(ws, eps_f, sol);
-    if (sol->status == FLATMPC_NUMERICAL_FAILURE && sol->mu > 0.0) {
+    if (sol->status == FLATMPC_NUMERICAL_FAILURE && sol->mu > FLATMPC_R(0.0)) {
         /* refinement: a point moved far by the rank-6 update loses digits (near the feasibility
          * boundary mu is large); search again from that mu and active set on a fresh factor */
         const int solves = sol->qp_solves; /* search_mu restarts this count */
@@ -370,9 +607,24 @@ int flatmpc_solve(flatmpc_workspace *ws, const double *x_tilde, const double *vs
     memcpy(sol->z, ws->qp.z, sizeof(sol->z));
     memcpy(sol->x0, ws->qp.z, sizeof(sol->x0));
     memcpy(sol->v0, ws->qp.z + NX, sizeof(sol->v0));
-    const double *parg[1] = {sol->z};
-    double *pres[1] = {sol->plan};
+    const flatmpc_real *parg[1] = {sol->z};
+    flatmpc_real *pres[1] = {sol->plan};
     if (flatmpc_problem_plan(parg, pres, ws->casadi_iw, ws->casadi_w, 0) != 0)
         sol->status = FLATMPC_NUMERICAL_FAILURE;
     return sol->status;
+}
+
+int flatmpc_solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
+                  flatmpc_real eps_f, int warm, flatmpc_solution *sol) {
+    memset(sol, 0, sizeof(*sol));
+#ifndef FLATMPC_NO_TIMER
+    struct timespec t0, t1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+#endif
+    const int status = solve(ws, x_tilde, vstar_rhs, eps_f, warm, sol);
+#ifndef FLATMPC_NO_TIMER
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    sol->c_time_us = 1e6 * (double)(t1.tv_sec - t0.tv_sec) + 1e-3 * (double)(t1.tv_nsec - t0.tv_nsec);
+#endif
+    return status;
 }

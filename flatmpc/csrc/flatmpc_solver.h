@@ -13,7 +13,9 @@
  * reported optimal.
  *
  * Dimensions come from the generated flatmpc_dims.h. No function allocates memory; the
- * workspace is a plain struct owned by the caller (static storage is fine).
+ * workspace is a plain struct owned by the caller (static storage is fine). Re-entrant: the
+ * library has no mutable global state, so threads may solve at the same time, each with its
+ * own workspace and solution (never share one workspace between concurrent calls).
  * Units: positions m, velocities m/s, inputs m/s^2 (the flat inputs v of eq. 19).
  */
 #ifndef FLATMPC_SOLVER_H
@@ -22,28 +24,19 @@
 #include <stddef.h>
 
 #include "flatmpc_dims.h"
+#include "flatmpc_real.h"
+#include "flatmpc_status.h"
+#ifndef FLATMPC_SOLVER_CASADI
 #include "flatmpc_qp.h"
+#endif
 
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-/* Values shared with flatmpc.status.SolveStatus. */
-typedef enum {
-    FLATMPC_OPTIMAL = 0,           /* verified optimal point                          */
-    FLATMPC_ITERATION_LIMIT = 1,   /* QP or multiplier search hit its iteration limit */
-    FLATMPC_INFEASIBLE = 2,        /* no nominal plan satisfies eq. 23 for this state */
-    FLATMPC_NUMERICAL_FAILURE = 3  /* factorisation failed, bad input or check failed */
-} flatmpc_status;
-
-/* The warm argument of flatmpc_solve(). */
-typedef enum {
-    FLATMPC_COLD = 0,          /* start from z = 0, mu = 0                                  */
-    FLATMPC_WARM = 1,          /* start from the active set of the last optimal solve if    */
-                               /* its ellipsoid was inactive (mu = 0), else cold            */
-    FLATMPC_WARM_SHIFTED = 2   /* same, each input row moved one stage earlier: the         */
-                               /* receding-horizon warm start for the next time step        */
-} flatmpc_warm_start;
+/* flatmpc_status and flatmpc_warm_start (FLATMPC_OPTIMAL..., FLATMPC_COLD, FLATMPC_WARM,
+ * FLATMPC_WARM_SHIFTED) and FLATMPC_SOLUTION_BYTES are generated from flatmpc/status.py into
+ * flatmpc_status.h: the Python enums are their only source. */
 
 /* Indices for flatmpc_dim(). */
 typedef enum {
@@ -57,48 +50,104 @@ typedef enum {
 } flatmpc_dim_index;
 
 typedef struct {
-    double x0[FLATMPC_NX];          /* x*_0, nominal initial state (6,)                   */
-    double v0[FLATMPC_NU];          /* v*_0, first nominal input (3,), m/s^2              */
-    double z[FLATMPC_NZ];           /* full decision vector (n,)                          */
-    double plan[FLATMPC_PLAN_LEN];  /* x*_0..x*_N stacked, (6 (N + 1),)                   */
+    flatmpc_real x0[FLATMPC_NX];          /* x*_0, nominal initial state (6,)                   */
+    flatmpc_real v0[FLATMPC_NU];          /* v*_0, first nominal input (3,), m/s^2              */
+    flatmpc_real z[FLATMPC_NZ];           /* full decision vector (n,)                          */
+    flatmpc_real plan[FLATMPC_PLAN_LEN];  /* x*_0..x*_N stacked, (6 (N + 1),)                   */
     int status;                     /* flatmpc_status                                     */
     int iterations;                 /* active-set steps summed over all QP solves         */
     int qp_solves;                  /* QPs solved in the search on mu                     */
-    double mu;                      /* ellipsoid multiplier: Hessian H + mu L'L           */
-    double objective;               /* 0.5 z' H z (eq. 22)                                */
-    double primal_residual;         /* max violation: A z <= b (unit rows, distance), ||L z|| -   */
+    flatmpc_real mu;                      /* ellipsoid multiplier: Hessian H + mu L'L           */
+    flatmpc_real objective;               /* 0.5 z' H z (eq. 22)                                */
+    flatmpc_real primal_residual;         /* max violation: A z <= b (unit rows, distance), ||L z|| -   */
                                     /* sqrt(eps_f) for the ellipsoid                          */
-    double dual_residual;           /* relative ||H z + A' lambda + mu L'L z||_inf        */
+    flatmpc_real dual_residual;           /* relative ||H z + A' lambda + mu L'L z||_inf        */
+    double c_time_us;               /* wall time of this flatmpc_solve inside C, us       */
+                                    /* (CLOCK_MONOTONIC; 0 when built with FLATMPC_NO_TIMER) */
 } flatmpc_solution;
 
+/* the layout the Python binding (flatmpc.codegen.solution_struct) was generated with */
+typedef char flatmpc_solution_size_check[sizeof(flatmpc_solution) == FLATMPC_SOLUTION_BYTES ? 1 : -1];
+
+#ifdef FLATMPC_SOLVER_CASADI
+/* the workspace of `flatmpc codegen --solver casadi` (flatmpc_casadi_solver.c): the arguments and
+ * results of the CasADi-generated functions; their own memory is static inside the generated code */
+typedef struct {
+    double p[FLATMPC_CASADI_NP];             /* [x_tilde, vstar_rhs, eps_f]                 */
+    double guess[FLATMPC_NZ];                /* initial point of the SQP                    */
+    double lam_guess[FLATMPC_NC + 1];        /* initial multipliers of the SQP              */
+    double lbz[FLATMPC_NZ], ubz[FLATMPC_NZ]; /* -inf, +inf: z is free                       */
+    double lbg[FLATMPC_NC + 1], ubg[FLATMPC_NC + 1]; /* -inf, 0: A z <= b, ellipsoid        */
+    double z[FLATMPC_NZ];                    /* SQP solution and phase-1 point              */
+    double lam_z[FLATMPC_NZ];
+    double lam_g[FLATMPC_NC + 1];            /* multipliers of the linear rows, ellipsoid   */
+    double g[FLATMPC_NC + 1];
+    double f;
+    double check[4];                         /* flatmpc_casadi_check / phase-1 certificate  */
+    double warm_z[FLATMPC_NZ];               /* last optimal z and its plan (warm start)    */
+    double warm_plan[FLATMPC_PLAN_LEN];
+    double warm_lam[FLATMPC_NC + 1];
+    int has_warm;
+    const double *arg[FLATMPC_CASADI_SZ_ARG];
+    double *res[FLATMPC_CASADI_SZ_RES];
+    FLATMPC_CASADI_INT iw[FLATMPC_CASADI_SZ_IW];
+    double w[FLATMPC_CASADI_SZ_W];
+    int budget;                              /* steps per solve, 0 = none (limits below)    */
+} flatmpc_workspace;
+#else
 typedef struct {
     flatmpc_qp qp;                          /* active-set state of the inner QP            */
-    double b[FLATMPC_NC];                   /* constraint right-hand side for this solve   */
-    double Lz[FLATMPC_NX];                  /* L z (6,)                                    */
-    double g[FLATMPC_NZ];                   /* L' L z (n,)                                 */
-    double M[FLATMPC_NZ * FLATMPC_NX];      /* (n, 6) J2 J2' L', sensitivity of z to mu    */
-    double Mu[FLATMPC_NZ * FLATMPC_NX];     /* (q, 6) R^{-1} J1' L', same for multipliers  */
+    flatmpc_real b[FLATMPC_NC];                   /* constraint right-hand side for this solve   */
+    flatmpc_real Lz[FLATMPC_NX];                  /* L z (6,)                                    */
+    flatmpc_real g[FLATMPC_NZ];                   /* L' L z (n,)                                 */
+    flatmpc_real M[FLATMPC_NX * FLATMPC_NZ];      /* J2 J2' L' (n, 6) by columns: z's sensitivity  */
+    flatmpc_real Mu[FLATMPC_NX * FLATMPC_NZ];     /* R^{-1} J1' L' (q, 6) by columns: u's          */
     int search_active[FLATMPC_NZ];          /* active set carried between QPs of a search  */
     int n_search_active;
     int warm_active[FLATMPC_NZ];            /* active set of the last optimal solve        */
     int n_warm_active;
-    double warm_mu;                         /* mu of the last optimal solve                */
+    flatmpc_real warm_mu;                         /* mu of the last optimal solve                */
     int has_warm;
-    double casadi_w[FLATMPC_CASADI_SZ_W];   /* work of the CasADi-generated evaluations    */
+    int budget;                             /* active-set steps per solve, 0 = no budget   */
+    int spent;                              /* steps charged so far in this solve          */
+    flatmpc_real casadi_w[FLATMPC_CASADI_SZ_W];   /* work of the CasADi-generated evaluations    */
     FLATMPC_CASADI_INT casadi_iw[FLATMPC_CASADI_SZ_IW];
 } flatmpc_workspace;
+#endif
+
 
 /* Prepare a workspace (clears the warm start). Not part of the solve path. */
 void flatmpc_init(flatmpc_workspace *ws);
 
+/* Steps charged per QP solve beyond its active-set iterations (-DFLATMPC_QP_SOLVE_COST=...;
+ * measured in flatmpc_solver.c). */
+#ifndef FLATMPC_QP_SOLVE_COST
+#define FLATMPC_QP_SOLVE_COST 24
+#endif
+
+/* Budget of every following solve, in active-set steps, each QP solve charged as
+ * FLATMPC_QP_SOLVE_COST steps; a solve that would exceed it stops with FLATMPC_ITERATION_LIMIT.
+ * 0 (the default after flatmpc_init) means no budget. CasADi's solver: each SQP iteration is
+ * one DAQP solve, charged likewise with DAQP's iterations (flatmpc_casadi_solver.c). */
+void flatmpc_set_budget(flatmpc_workspace *ws, int steps);
+
 /* Solve eqs. 22-23 for the measured error x_tilde (6,) and the V* right-hand side
  * vstar_rhs (FLATMPC_NV_ROWS,), terminal level eps_f > 0. warm (flatmpc_warm_start) chooses
  * the start; without a previous optimal solve every start is cold. Returns sol->status. */
-int flatmpc_solve(flatmpc_workspace *ws, const double *x_tilde, const double *vstar_rhs,
-                  double eps_f, int warm, flatmpc_solution *sol);
+int flatmpc_solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
+                  flatmpc_real eps_f, int warm, flatmpc_solution *sol);
 
 /* sizeof(flatmpc_workspace), for bindings that allocate it themselves. */
 size_t flatmpc_workspace_bytes(void);
+
+/* sizeof(flatmpc_real): 8 (double) or 4 (float, -DFLATMPC_SINGLE), for bindings. */
+size_t flatmpc_real_bytes(void);
+
+/* sizeof(flatmpc_solution): bindings check it against their own layout at load. */
+size_t flatmpc_solution_bytes(void);
+
+/* "flatmpc" (this core) or "casadi" (the solver CasADi generates behind the same API). */
+const char *flatmpc_solver_kind(void);
 
 /* Problem dimensions (flatmpc_dim_index), for bindings. Returns -1 for an unknown index. */
 int flatmpc_dim(int which);

@@ -42,6 +42,7 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from firmware_bridge.errors import MockQtmError
 from firmware_bridge.mocap import (
     MICROSECONDS_PER_SECOND,
     MM_PER_M,
@@ -165,10 +166,6 @@ def parameters_xml(body_names: Sequence[str]) -> str:
     )
 
 
-class MockQtmError(RuntimeError):
-    """The fake server could not start or was misused."""
-
-
 class MockQtmServer:
     """Fake QTM RT server on its own thread and asyncio loop.
 
@@ -235,6 +232,11 @@ class MockQtmServer:
     def mode(self, mode: ServerMode) -> None:
         with self._lock:
             self._mode = mode
+
+    def is_visible(self, body: str) -> bool:
+        """False while ``body`` is hidden by :meth:`set_visible`."""
+        with self._lock:
+            return body not in self._hidden
 
     def set_visible(self, body: str, visible: bool) -> None:
         """Hide (NaN in every frame) or show a body."""

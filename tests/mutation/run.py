@@ -1,0 +1,165 @@
+"""Mutation testing of the safety, control and simulation paths (``make mutation``).
+
+For each target of ``targets.toml`` (a module, the fast tests that exercise it and, optionally,
+the functions to mutate), the tracked and untracked-but-not-ignored files of the working tree
+are copied into a scratch folder together with the built solver (``codegen/build``), mutmut 3 is
+configured there to mutate only that module and to run only those tests, and its verdicts are
+collected. Survivors listed in ``equivalent.toml`` (one line of reason each: the mutant cannot
+change behaviour) are counted as ``equivalent``; every other survivor is listed.
+
+Writes ``build/mutation.json``::
+
+    {"modules": {path: {"killed", "survived", "timeout", "equivalent", "no_tests", "score",
+                        "survivors": [name, ...]}}, "seconds": float}
+
+``score`` is killed / (killed + survived); a mutant that no test runs ("no tests") counts as
+survived. Not part of CI (about 10-20 minutes on 2 cores); run it after changing a listed module
+or its tests. Mutant names carry a per-function counter, so an equivalent entry is matched by its
+name *and* the mutated line it records; a stale entry is reported, not silently applied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+STATUS = {0: "survived", 1: "killed", 3: "killed", 5: "no_tests", 33: "no_tests", 36: "timeout"}
+STATUS |= {code: "timeout" for code in (-24, 24, 152, 255)}
+STATUS |= {code: "killed" for code in (-11, -9, 37)}  # a crash or a type error is a detected change
+
+
+def _copy_tree(dest: Path) -> None:
+    """Copy what git would commit now (tracked + untracked, not ignored) and the built solver."""
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True, capture_output=True
+    ).stdout.split(b"\0")
+    for name in filter(None, files):
+        src = ROOT / name.decode()
+        if src.is_file():
+            (dest / name.decode()).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name.decode())
+    build = ROOT / "codegen" / "build"
+    if build.is_dir():
+        shutil.copytree(build, dest / "codegen" / "build")
+
+
+def _configure(work: Path, module: str, tests: list[str]) -> None:
+    text = (work / "pyproject.toml").read_text()
+    text += (
+        "\n[tool.mutmut]\n"
+        'source_paths = ["flatmpc", "firmware_bridge"]\n'
+        f"only_mutate = {json.dumps([module])}\n"
+        f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n"
+        'pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-q", "-m", "not slow"]\n'
+    )
+    (work / "pyproject.toml").write_text(text)
+
+
+def _mutated_line(work: Path, mutmut: Path, name: str) -> str:
+    """The first added line of ``mutmut show name`` (the mutant's new code)."""
+    out = subprocess.run([str(mutmut), "show", name], cwd=work, capture_output=True, text=True).stdout
+    added = [ln[1:].strip() for ln in out.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+    return added[0] if added else ""
+
+
+def run_target(
+    target: dict[str, Any], equivalents: dict[str, str], mutmut: Path, jobs: int
+) -> dict[str, Any]:
+    """Mutate one module against its tests; the counts and the survivors."""
+    module = target["module"]
+    with tempfile.TemporaryDirectory(prefix="flatmpc-mutation-") as tmp:
+        work = Path(tmp)
+        _copy_tree(work)
+        _configure(work, module, target["tests"])
+        dotted = module.removesuffix(".py").replace("/", ".")
+        patterns = [f"{dotted}.*{fn}__mutmut_*" for fn in target.get("functions", [])]
+        cmd = [str(mutmut), "run", "--max-children", str(jobs), *patterns]
+        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+        meta_path = work / "mutants" / f"{module}.meta"
+        if not meta_path.exists():
+            sys.exit(f"mutation: mutmut failed on {module}: {proc.stderr.strip().splitlines()[-1:]}")
+        codes: dict[str, int | None] = json.loads(meta_path.read_text())["exit_code_by_key"]
+        if patterns:
+            wanted = [f"{fn}__mutmut_" for fn in target["functions"]]
+            codes = {k: v for k, v in codes.items() if any(w in k for w in wanted)}
+        counts: Counter[str] = Counter()
+        survivors, stale = [], []
+        for name, code in sorted(codes.items()):
+            status = STATUS.get(code, "killed") if code is not None else "not_checked"
+            if status in ("survived", "no_tests"):
+                reason_line = equivalents.get(name)
+                if reason_line is not None:
+                    if reason_line == _mutated_line(work, mutmut, name):
+                        counts["equivalent"] += 1
+                        continue
+                    stale.append(name)
+                survivors.append(f"{name} [{status}]: {_mutated_line(work, mutmut, name)}")
+                counts["survived" if status == "survived" else "no_tests"] += 1
+            else:
+                counts[status] += 1
+    denominator = counts["killed"] + counts["survived"] + counts["no_tests"]
+    return {
+        "killed": counts["killed"],
+        "survived": counts["survived"] + counts["no_tests"],
+        "timeout": counts["timeout"],
+        "equivalent": counts["equivalent"],
+        "no_tests": counts["no_tests"],
+        "score": round(counts["killed"] / denominator, 4) if denominator else None,
+        "survivors": survivors,
+        "stale_equivalents": stale,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=str(ROOT / "build" / "mutation.json"))
+    parser.add_argument("--only", action="append", default=[], help="run only this module (repeatable)")
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args(argv)
+    mutmut = Path(sys.executable).parent / "mutmut"
+    if not mutmut.exists():
+        sys.exit("mutation: mutmut is not installed in this environment (pip install -e '.[dev]')")
+    targets = tomllib.loads((HERE / "targets.toml").read_text())["target"]
+    equivalents = {
+        e["name"]: e["line"] for e in tomllib.loads((HERE / "equivalent.toml").read_text()).get("mutant", [])
+    }
+    start = time.monotonic()
+    report: dict[str, Any] = {"modules": {}}
+    for target in targets:
+        if args.only and target["module"] not in args.only:
+            continue
+        t0 = time.monotonic()
+        result = run_target(target, equivalents, mutmut, args.jobs)
+        report["modules"][target["module"]] = result
+        print(
+            f"{target['module']}: killed {result['killed']}, survived {result['survived']}, "
+            f"timeout {result['timeout']}, equivalent {result['equivalent']}, score {result['score']} "
+            f"({time.monotonic() - t0:.0f} s)"
+        )
+        for line in result["survivors"]:
+            print(f"  survived: {line}")
+        for name in result["stale_equivalents"]:
+            print(f"  stale equivalent entry (its mutated line changed): {name}")
+    report["seconds"] = round(time.monotonic() - start, 1)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    tmp.replace(out)
+    print(f"wrote {out} in {report['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

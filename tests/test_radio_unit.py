@@ -1,0 +1,182 @@
+"""The setpoint stream and its watchdog (firmware_bridge.radio), without a drone.
+
+cflib's own ``Commander`` packs the packets into a capture in place of cflib's ``Crazyflie``; the
+link's stream thread runs in real time (tens of ms per test). Expected bytes are packed here by
+hand from cflib 0.1.34 ``crazyflie/commander.py`` (``send_setpoint`` line 96: ``<fffH`` with
+``-pitch``; ``send_stop_setpoint`` line 117: ``<B`` type 0 on port 7 channel 0;
+``send_notify_setpoint_stop`` lines 104-108: ``<BI`` type 0 on port 7 channel 1).
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+from typing import Any
+
+import pytest
+from cflib.crazyflie.commander import Commander
+
+from firmware_bridge.radio import CrazyflieLink, DescentPlan, RadioError
+from firmware_bridge.wire import Setpoint, ThrustMap
+from flatmpc.command import Command
+
+STOP = (0x07, 0, struct.pack("<B", 0))
+NOTIFY_STOP = (0x07, 1, struct.pack("<BI", 0, 0))
+TM = ThrustMap(mass_kg=1.0, newton_per_unit=1e-3, motor_off_below=1000)  # field = 1000 T
+PERIOD = 0.01  # the default 100 Hz
+
+
+def _setpoint_packet(roll: float, pitch: float, yaw: float, thrust: int) -> tuple[int, int, bytes]:
+    return (0x03, 0, struct.pack("<fffH", roll, -pitch, yaw, thrust))
+
+
+class FakeCrazyflie:
+    """cflib's Crazyflie as the commander uses it: ``send_packet`` and ``link``."""
+
+    def __init__(self) -> None:
+        self.link = self
+        self.commander = Commander(self)
+        self.packets: list[tuple[float, int, int, bytes]] = []
+        self.fail: str | None = None
+
+    def send_packet(self, pk: Any) -> None:
+        if self.fail is not None:
+            raise OSError(self.fail)
+        self.packets.append((time.monotonic(), pk.port, pk.channel, bytes(pk.data)))
+
+    def after(self, t: float) -> list[tuple[int, int, bytes]]:
+        return [(port, ch, data) for when, port, ch, data in list(self.packets) if when >= t]
+
+
+@pytest.fixture
+def streaming() -> Any:
+    from firmware_bridge.radio import RadioConfig
+
+    link = CrazyflieLink("fake://0", RadioConfig(thrust_map=TM))
+    cf = FakeCrazyflie()
+    link._cf = cf  # type: ignore[assignment]
+    link._start_stream()
+    yield link, cf
+    link.stop_motors()
+
+
+def _plan(*segments: tuple[float, int]) -> DescentPlan:
+    return DescentPlan(tuple((until, Setpoint(0.0, 0.0, 0.0, thrust)) for until, thrust in segments))
+
+
+def _wait(event: threading.Event, timeout: float = 3.0) -> None:
+    assert event.wait(timeout), "the stream did not finish its plan"
+
+
+def test_descent_plan_segments_are_half_open() -> None:
+    plan = _plan((0.25, 9000), (0.5, 8000))
+    assert plan.at(0.0).thrust == 9000  # type: ignore[union-attr]
+    assert plan.at(0.25).thrust == 8000  # type: ignore[union-attr]
+    assert plan.at(0.5) is None and plan.at(2.0) is None
+
+
+def test_the_stream_holds_the_latest_command(streaming: Any) -> None:
+    link, cf = streaming
+    sp = link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    assert sp == Setpoint(0.0, 0.0, 0.0, 9500)
+    t0 = link.last_sent_at
+    time.sleep(0.1)
+    held = cf.after(t0)
+    assert len(held) >= 2 and set(held) == {_setpoint_packet(0.0, 0.0, 0.0, 9500)}
+    assert link.streaming and not link.descending_open_loop and link.plan_reason is None
+
+
+def test_the_watchdog_flies_the_plan_then_stops(streaming: Any) -> None:
+    link, cf = streaming
+    calls: list[float] = []
+
+    def fallback() -> DescentPlan:
+        calls.append(time.monotonic())
+        return _plan((0.3, 9000), (0.6, 8000))  # long enough for a late stream tick
+
+    link.set_watchdog(0.1, fallback)
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    t_cmd = link.last_sent_at
+    _wait(link.plan_done)
+    start = link.plan_started_at
+    assert link.plan_reason == "watchdog" and len(calls) == 1
+    assert t_cmd + 0.1 < start <= t_cmd + 0.1 + 3 * PERIOD + 0.5  # generous: a loaded machine
+    assert link.descending_open_loop and not link.streaming
+    sent = cf.after(start)
+    down, hold = _setpoint_packet(0.0, 0.0, 0.0, 9000), _setpoint_packet(0.0, 0.0, 0.0, 8000)
+    assert sent[0] == down and hold in sent
+    cut = sent.index(STOP)
+    assert set(sent[:cut]) == {down, hold}
+    assert sent[:cut].index(hold) == sum(p == down for p in sent[:cut])  # down first, then hold
+    assert sent[cut:] == [STOP, STOP, STOP, NOTIFY_STOP]
+    assert link.motors_stopped_at is not None and link.motors_stopped_at >= start + 0.6
+    with pytest.raises(RadioError, match="not streaming"):
+        link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+
+
+def test_fresh_commands_keep_the_watchdog_off(streaming: Any) -> None:
+    link, _ = streaming
+    link.set_watchdog(0.5, lambda: _plan((0.05, 9000)))
+    for _ in range(8):
+        link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+        time.sleep(0.02)
+    assert not link.descending_open_loop and link.plan_started_at is None and link.streaming
+
+
+def test_no_watchdog_while_the_held_thrust_is_zero(streaming: Any) -> None:
+    link, cf = streaming
+    link.set_watchdog(0.03, lambda: _plan((0.05, 9000)))
+    assert link.set_command(Command(T=0.0, phi=0.0, theta=0.0)) == Setpoint(0.0, 0.0, 0.0, 0)
+    time.sleep(0.15)
+    assert not link.descending_open_loop and link.streaming
+    assert _setpoint_packet(0.0, 0.0, 0.0, 9000) not in cf.after(0.0)
+
+
+def test_no_watchdog_until_it_is_armed(streaming: Any) -> None:
+    link, _ = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    time.sleep(0.15)
+    assert not link.descending_open_loop and link.streaming
+
+
+def test_a_requested_descent_keeps_its_plan_and_refuses_commands(streaming: Any) -> None:
+    link, cf = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    first = _plan((0.3, 7000))
+    t_req = time.monotonic()
+    link.descend_open_loop(first)
+    link.descend_open_loop(_plan((5.0, 12000)))  # a second request does not replace it
+    assert link.descending_open_loop and link.plan_reason == "requested"
+    assert link.set_command(Command(T=12.0, phi=0.0, theta=0.0)) is None
+    _wait(link.plan_done)
+    assert t_req <= link.plan_started_at <= t_req + 0.5
+    sent = cf.after(link.plan_started_at)
+    cut = sent.index(STOP)
+    assert cut >= 2 and set(sent[:cut]) == {_setpoint_packet(0.0, 0.0, 0.0, 7000)}
+    assert sent[cut:] == [STOP, STOP, STOP, NOTIFY_STOP]
+    assert 0.3 <= link.motors_stopped_at - link.plan_started_at <= 0.3 + 0.5
+
+
+def test_a_failed_send_stops_the_stream_with_the_reason(streaming: Any) -> None:
+    link, cf = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    cf.fail = "radio unplugged"
+    deadline = time.monotonic() + 2.0
+    while link.streaming and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert not link.streaming and link.error == "send failed: radio unplugged"
+    with pytest.raises(RadioError, match="not streaming: send failed: radio unplugged"):
+        link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+
+
+def test_stop_motors_sends_the_stop_once(streaming: Any) -> None:
+    link, cf = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    link.stop_motors()
+    link.stop_motors()
+    tail = [(p, ch, d) for _, p, ch, d in cf.packets if p == 0x07]
+    assert tail == [STOP, STOP, STOP, NOTIFY_STOP]
+    n = len(cf.packets)
+    time.sleep(0.05)
+    assert len(cf.packets) == n  # the stream is over
