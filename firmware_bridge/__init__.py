@@ -15,7 +15,7 @@ The names load on first use (PEP 562), so ``import firmware_bridge`` does not lo
 
 from __future__ import annotations
 
-import importlib
+from flatmpc.lazy import lazy_exports
 
 TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (mypy and ruff know the name)
 
@@ -61,8 +61,6 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:  # the same names for type checkers and editors
-    from typing import Any
-
     from firmware_bridge.errors import FlightError, MocapError, RadioError
     from firmware_bridge.flight import FlightConfig, FlightResult, check_hardware, fly_hardware
     from firmware_bridge.flightlog import FlightLog, read_flight_log
@@ -73,15 +71,4 @@ if TYPE_CHECKING:  # the same names for type checkers and editors
     from firmware_bridge.wire import FirmwareThrust, Propellers, SignMap, ThrustMap
 
 
-def __getattr__(name: str) -> Any:
-    """Import a public name from its home module on first use (PEP 562)."""
-    home = _HOMES.get(name)
-    if home is None:
-        raise AttributeError(f"module 'firmware_bridge' has no attribute {name!r}")
-    value = getattr(importlib.import_module(home), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_exports(__name__, _HOMES, globals())

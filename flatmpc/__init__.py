@@ -13,7 +13,7 @@ and CasADi come in only with the names that need them.
 
 from __future__ import annotations
 
-import importlib
+from flatmpc.lazy import lazy_exports
 
 TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (mypy and ruff know the name)
 
@@ -58,8 +58,6 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:  # the same names for type checkers and editors
-    from typing import Any
-
     from flatmpc.command import Command
     from flatmpc.config import Config, load_config
     from flatmpc.controller import TubeController
@@ -70,15 +68,4 @@ if TYPE_CHECKING:  # the same names for type checkers and editors
     from flatmpc.synthesis import TubeDesign, design_for, load, save, synthesize
 
 
-def __getattr__(name: str) -> Any:
-    """Import a public name from its home module on first use (PEP 562)."""
-    home = _HOMES.get(name)
-    if home is None:
-        raise AttributeError(f"module 'flatmpc' has no attribute {name!r}")
-    value = getattr(importlib.import_module(home), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_exports(__name__, _HOMES, globals())
