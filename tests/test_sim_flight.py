@@ -43,17 +43,11 @@ def controller_factory(config: Config) -> Any:
     return make
 
 
-@pytest.mark.parametrize(
-    ("fault", "event"),
-    [
-        ("mocap-loss@4", "mocap_lost"),
-        ("low-battery@4", "low_battery"),
-        ("stall@4:3", "control_stall"),
-        ("sigint@4", "operator_land"),
-    ],
-)
-def test_fault_drill_lands_softly(controller_factory: Any, tmp_path: Path, fault: str, event: str) -> None:
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, faults=[parse_fault(fault)])
+def test_fault_drill_on_a_moving_reference_lands_softly(controller_factory: Any, tmp_path: Path) -> None:
+    """The drill of ``flatmpc fly --fault`` while the drone flies the circle (every LAND cause from
+    a hover: ``test_flight.py``; each drill through the CLI: ``test_cli_fly.py``)."""
+    event = "mocap_lost"
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, faults=[parse_fault("mocap-loss@4")])
     assert result.motor_stop is not None
     assert result.motor_stop["z_m"] < TOUCHDOWN_Z_M  # type: ignore[operator]
     assert abs(result.motor_stop["vz_mps"]) < TOUCHDOWN_VZ_MPS  # type: ignore[arg-type]
