@@ -45,6 +45,7 @@ fake QTM on loopback, through the real cflib and qtm-rt stacks.
 from __future__ import annotations
 
 import functools
+import gc
 import logging
 import math
 import queue
@@ -384,16 +385,34 @@ class _Segment:
         return x, acc
 
 
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep the garbage collector's full passes out of the flight.
+
+    A full pass of CPython's cyclic collector holds the GIL while it scans every object: with
+    CasADi, SciPy and cflib loaded that is about 80,000 objects and 50-130 ms (measured), during
+    which no thread runs: no setpoint, no mocap frame, no safety check. One collection before
+    the checks, then ``gc.freeze()``, moves everything alive to the permanent generation, so the
+    passes during the flight scan only what the flight allocates. ``gc.unfreeze()`` after it.
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 class _StepWorker:
     """One daemon thread that runs the control steps, so a stalled step blocks only itself."""
 
     def __init__(self) -> None:
-        self._jobs: queue.Queue[tuple[Callable[[], Command], Future[Command]]] = queue.Queue()
+        self._jobs: queue.Queue[tuple[Callable[[], Command], Future[Command]] | None] = queue.Queue()
         threading.Thread(target=self._run, name="control-step", daemon=True).start()
 
     def _run(self) -> None:
-        while True:
-            job, future = self._jobs.get()
+        while (item := self._jobs.get()) is not None:
+            job, future = item
             try:
                 future.set_result(job())
             except BaseException as exc:  # handed to the waiting thread
@@ -403,6 +422,10 @@ class _StepWorker:
         future: Future[Command] = Future()
         self._jobs.put((job, future))
         return future
+
+    def close(self) -> None:
+        """The thread ends after the job it runs (a stalled step is abandoned, not waited for)."""
+        self._jobs.put(None)
 
 
 class Flight:
@@ -824,7 +847,15 @@ class Flight:
         )
 
     def run(self) -> FlightResult:
-        """Checks, then fly; always ends with the motors off. Raises FlightError on a failed check."""
+        """Checks, then fly; always ends with the motors off. Raises FlightError on a failed check.
+
+        The garbage collector's one full pass comes before the checks, on the ground
+        (:func:`frozen_heap`).
+        """
+        with frozen_heap():
+            return self._run()
+
+    def _run(self) -> FlightResult:
         checks = self.preflight()
         failed = [c for c in checks if not c.ok]
         if failed:
@@ -842,6 +873,9 @@ class Flight:
                 self.link.stop_motors()
                 self._observe()
                 self._t_end = self._clock()
+                if self._worker is not None:
+                    self._worker.close()
+                    self._worker = None
         return self._result(checks, self._clock() - self._t0)
 
     def _sequence(self) -> None:
