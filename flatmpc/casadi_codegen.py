@@ -6,7 +6,8 @@ the bridge and the C harness run either:
 
 - the problem is stated from the design in CasADi: ``x*_{i+1} = A x*_i + B v*_i`` (eq. 23a,
   states eliminated symbolically), the cost of eq. 22, ``Z (x~ - x*_0)`` (eq. 23b),
-  ``v*_i in V*`` (eq. 23c) and the terminal ellipsoid ``x*_N' P x*_N <= eps_f`` (eq. 12) kept
+  ``v*_i in V*`` (eq. 23c), the optional state box of :mod:`flatmpc.mpc` and the terminal
+  ellipsoid ``x*_N' P x*_N <= eps_f`` (eq. 12) kept
   exact as a quadratic constraint;
 - it is solved by CasADi's ``sqpmethod`` (exact Hessian) over the dual active-set QP solver DAQP
   (``qpsol`` "daqp", tolerances 1e-12), a codegen-capable pair: measured on random and
@@ -58,7 +59,7 @@ from flatmpc.codegen import (
     status_header,
 )
 from flatmpc.fileio import write_atomic
-from flatmpc.mpc import CondensedQCQP
+from flatmpc.mpc import CondensedQCQP, build_condensed, state_box_rows
 from flatmpc.synthesis import TubeDesign
 
 log = logging.getLogger(__name__)
@@ -87,15 +88,19 @@ CFLAGS = ("-std=c99", "-O2", "-fPIC", "-Wall", "-Wno-unused-variable", "-Wno-unu
 def _statement(design: TubeDesign) -> dict[str, ca.SX]:
     """Eqs. 22-23 as CasADi expressions of ``z = [x*_0, v*_0..v*_{N-1}]`` and ``p = [x~, vstar_rhs, eps_f]``.
 
-    Returns ``z``, ``p``, ``f`` (cost, eq. 22), ``lin`` (``A z - b``: Z rows then V* rows per
-    stage, each divided by its norm), ``ell`` (``x*_N' P x*_N - eps_f``), ``Lz2``
+    ``vstar_rhs`` is the runtime right-hand side of :meth:`flatmpc.mpc.CondensedQCQP.parameter`
+    (``V*``'s, then the state box's per stage). Returns ``z``, ``p``, ``f`` (cost, eq. 22), ``lin``
+    (``A z - b``: Z rows, V* rows per stage, then state-box rows per stage, each divided by its
+    norm), ``ell`` (``x*_N' P x*_N - eps_f``), ``Lz2``
     (``x*_N' P x*_N``) and ``plan`` (``x*_0..x*_N`` stacked, ``6 (N+1)``).
     """
     N = design.horizon
     G, Zs = design.V_star.A, design.Z
     z = ca.SX.sym("z", NX + NU * N)
     x_tilde = ca.SX.sym("x_tilde", NX)
-    vstar_rhs = ca.SX.sym("vstar_rhs", G.shape[0])
+    S, _ = state_box_rows(design)
+    m_v, m_s = G.shape[0], S.shape[0]
+    vstar_rhs = ca.SX.sym("vstar_rhs", m_v + m_s * (N + 1))
     eps_f = ca.SX.sym("eps_f")
     Q, R, P = (ca.DM(m) for m in (design.Q, design.R, design.P))
     A, B = ca.DM(design.A), ca.DM(design.B)
@@ -106,9 +111,13 @@ def _statement(design: TubeDesign) -> dict[str, ca.SX]:
     for i in range(N):
         v = z[NX + NU * i : NX + NU * (i + 1)]
         cost += ca.bilin(Q, x, x) + ca.bilin(R, v, v)
-        rows.append((ca.DM(G) @ v - vstar_rhs) / ca.DM(g_norm))  # (23c)
+        rows.append((ca.DM(G) @ v - vstar_rhs[:m_v]) / ca.DM(g_norm))  # (23c)
         x = A @ x + B @ v  # (23a)
         states.append(x)
+    Sx = build_condensed(design).Sx if m_s else None
+    for i, state in enumerate(states if Sx is not None else []):  # S x*_i <= box_rhs_i
+        s_norm = np.linalg.norm(S @ Sx[NX * i : NX * (i + 1)], axis=1)  # type: ignore[index]
+        rows.append((ca.DM(S) @ state - vstar_rhs[m_v + m_s * i : m_v + m_s * (i + 1)]) / ca.DM(s_norm))
     Lz2 = ca.bilin(P, x, x)
     return {
         "z": z,
@@ -215,9 +224,9 @@ def _dims_header(qp: CondensedQCQP, functions: list[ca.Function]) -> str:
         "FLATMPC_NX": NX,
         "FLATMPC_NU": NU,
         "FLATMPC_HORIZON": qp.N,
-        "FLATMPC_NV_ROWS": qp.m_v,
+        "FLATMPC_NV_ROWS": qp.m_p,  # the runtime right-hand side: V*'s, then the state box's
         "FLATMPC_PLAN_LEN": NX * (qp.N + 1),
-        "FLATMPC_CASADI_NP": NX + qp.m_v + 1,
+        "FLATMPC_CASADI_NP": NX + qp.m_p + 1,
         "FLATMPC_CASADI_SZ_ARG": max(int(f.sz_arg()) for f in functions),
         "FLATMPC_CASADI_SZ_RES": max(int(f.sz_res()) for f in functions),
         "FLATMPC_CASADI_SZ_IW": max(1, *(int(f.sz_iw()) for f in functions)),

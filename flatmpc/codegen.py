@@ -93,11 +93,13 @@ def _row_norms(qp: CondensedQCQP) -> Array:
 def _casadi_functions(qp: CondensedQCQP) -> tuple[ca.Function, ca.Function]:
     """CasADi evaluations exported to C.
 
-    ``flatmpc_problem_rhs(x~ (6,), vstar_rhs (m_v,)) -> b / ||a_i|| (m,)`` (the right-hand side
-    of the unit-norm rows) and ``flatmpc_problem_plan(z (n,)) -> Sx z (6 (N+1),)``.
+    ``flatmpc_problem_rhs(x~ (6,), vstar_rhs (m_p,)) -> b / ||a_i|| (m,)`` (the right-hand side
+    of the unit-norm rows; ``vstar_rhs`` is the runtime right-hand side of
+    :meth:`flatmpc.mpc.CondensedQCQP.parameter`: ``V*``'s, then the state box's if any) and
+    ``flatmpc_problem_plan(z (n,)) -> Sx z (6 (N+1),)``.
     """
     x_tilde = ca.SX.sym("x_tilde", NX)
-    vstar_rhs = ca.SX.sym("vstar_rhs", qp.m_v)
+    vstar_rhs = ca.SX.sym("vstar_rhs", qp.m_p)
     scale = 1.0 / _row_norms(qp)
     Bp = ca.DM(sparse.csc_matrix(qp.Bp * scale[:, None]))
     b = ca.DM(qp.b0 * scale) + ca.mtimes(Bp, ca.vertcat(x_tilde, vstar_rhs))
@@ -178,7 +180,7 @@ def _dims_header(qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Functio
         "FLATMPC_NX": NX,
         "FLATMPC_NU": NU,
         "FLATMPC_HORIZON": qp.N,
-        "FLATMPC_NV_ROWS": qp.m_v,
+        "FLATMPC_NV_ROWS": qp.m_p,  # the runtime right-hand side: V*'s, then the state box's
         "FLATMPC_PLAN_LEN": NX * (qp.N + 1),
         "FLATMPC_CASADI_SZ_W": sz_w,
         "FLATMPC_CASADI_SZ_IW": sz_iw,
@@ -270,12 +272,15 @@ def z_rows_reduced(qp: CondensedQCQP) -> tuple[Array, Array]:
 
 
 def _shifted_rows(qp: CondensedQCQP) -> Array:
-    """Row index of each constraint one stage earlier: Z rows stay, V* rows of stage i move to
-    stage i - 1, those of stage 0 leave (-1). Rows: m_z of Z, then m_v per stage (eq. 23)."""
+    """Row index of each constraint one stage earlier: Z rows stay, V* (and state-box) rows of
+    stage i move to stage i - 1, those of stage 0 leave (-1). Rows: m_z of Z, then m_v per stage
+    (eq. 23), then m_s per stage 0..N (the state box, :func:`flatmpc.mpc.build_condensed`)."""
     rows = np.arange(qp.m)
-    shifted = rows - qp.m_v
+    box = qp.m_z + qp.N * qp.m_v
+    shifted = np.where(rows < box, rows - qp.m_v, rows - qp.m_s)
     shifted[rows < qp.m_z] = rows[rows < qp.m_z]
     shifted[(rows >= qp.m_z) & (rows < qp.m_z + qp.m_v)] = -1
+    shifted[(rows >= box) & (rows < box + qp.m_s)] = -1
     return shifted
 
 

@@ -65,6 +65,9 @@ class TuningConfig:
     ``recovery_level`` ``rho >= 1``: when the error leaves the previous step's tube by more than
     ``rho`` (``x~_k - x~*_{1|k-1}`` outside ``rho Z``, only possible for a disturbance outside
     ``W``) the recovery law of :mod:`flatmpc.controller` takes over (default 1; 0: never).
+    ``state_box`` (m): ``[x_lo, x_hi, y_lo, y_hi, z_lo, z_hi]`` of the position (floor, geofence;
+    ``-inf``/``inf`` for an open side), imposed on the nominal plan tightened by ``Z``
+    (:func:`flatmpc.mpc.build_condensed`); ``None`` (the default): no box, the paper's problem.
     """
 
     horizon: int
@@ -76,6 +79,7 @@ class TuningConfig:
     observer_gain: float = 0.2
     d_max: tuple[float, float, float] = (0.2, 0.2, 0.2)
     recovery_level: float = 1.0
+    state_box: tuple[float, float, float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -104,10 +108,12 @@ class Config:
     reference: ReferenceConfig
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (TOML/JSON friendly; ``vref_box`` omitted when None)."""
+        """Plain nested dict (TOML/JSON friendly; ``vref_box`` and ``state_box`` omitted when None)."""
         data = asdict(self)
         if data["reference"]["vref_box"] is None:
             data["reference"] = {}
+        if data["tuning"]["state_box"] is None:
+            del data["tuning"]["state_box"]
         return data
 
 
@@ -143,6 +149,23 @@ def _vector(key: str, value: Any, length: int) -> tuple[float, ...]:
 def _require(key: str, value: Any, ok: bool, allowed: str) -> None:
     if not ok:
         raise ConfigError(f"{key} = {value!r} is out of range: {allowed}")
+
+
+def _state_box(value: Any) -> tuple[float, ...] | None:
+    """``tuning.state_box``: six bounds (m), each lower below its upper, +-inf for an open side."""
+    if value is None:
+        return None
+    key = "tuning.state_box"
+    if not isinstance(value, list) or len(value) != 6:
+        raise ConfigError(f"{key} = {value!r}: expected [x_lo, x_hi, y_lo, y_hi, z_lo, z_hi] (m)")
+    for item in value:
+        if isinstance(item, bool) or not isinstance(item, int | float) or math.isnan(item):
+            raise ConfigError(f"{key} = {value!r}: expected numbers (inf allowed for an open side)")
+    box = tuple(float(item) for item in value)
+    ordered = all(box[2 * j] < box[2 * j + 1] for j in range(3))
+    _require(key, value, ordered, "each lower bound below its upper")
+    _require(key, value, any(math.isfinite(b) for b in box), "at least one bound must be finite")
+    return box
 
 
 def _build(raw: dict[str, dict[str, Any]]) -> Config:
@@ -225,12 +248,14 @@ def _build(raw: dict[str, dict[str, Any]]) -> Config:
     )
     rho = _number("tuning.recovery_level", t.get("recovery_level", 1.0))
     _require("tuning.recovery_level", rho, rho == 0 or rho >= 1, "must be 0 (off) or >= 1")
+    state_box = _state_box(t.get("state_box"))
     tuning = replace(
         tuning,
         offset_free=offset_free,
         observer_gain=gain,
         d_max=d_max,  # type: ignore[arg-type]
         recovery_level=rho,
+        state_box=state_box,  # type: ignore[arg-type]
     )
     invariant = InvariantConfig(precision=_number("invariant.precision", i["precision"]))
     _require("invariant.precision", invariant.precision, 1e-9 <= invariant.precision <= 1.0, "in [1e-9, 1]")

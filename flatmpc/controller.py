@@ -42,7 +42,7 @@ from numpy.typing import ArrayLike
 from flatmpc.command import Command
 from flatmpc.errors import ReferenceTrajectoryError
 from flatmpc.flatness import Array, phi_psi
-from flatmpc.mpc import MpcSolution, build_condensed
+from flatmpc.mpc import MpcSolution, build_condensed, terminal_fits_box
 from flatmpc.offset_free import DisturbanceObserver
 from flatmpc.reference import Reference, check_ts
 from flatmpc.sets import Polytope
@@ -131,6 +131,12 @@ class TubeController:
         self.design = design
         self.reference = reference
         self.qp = build_condensed(design)
+        if self.qp.m_s and not terminal_fits_box(design, reference.x_ref):
+            log.warning(
+                "reference %r: x_ref (+) E_f (+) Z leaves the state box, so the box may cost recursive "
+                "feasibility (flatmpc.mpc)",
+                reference.name,
+            )
         self.solver = make_backend(backend, design, self.qp, library)
         self.backend = backend
         self._rhs = design.V_star.b.copy()
@@ -160,6 +166,14 @@ class TubeController:
             return ref.x_ref[k], ref.v_ref[k]
         return ref.x_ref[-1], np.zeros(3)
 
+    def _parameter(self, k: int) -> Array:
+        """The solver's runtime right-hand side at step ``k``: ``V*``'s, and with a state box its
+        rows for the reference ``x_ref_{k..k+N}`` (:meth:`flatmpc.mpc.CondensedQCQP.parameter`)."""
+        if self.qp.m_s == 0:
+            return self._rhs
+        window = np.array([self.reference_at(k + i)[0] for i in range(self.qp.N + 1)])
+        return self.qp.parameter(self._rhs, window)
+
     def step(self, x: ArrayLike, psi: float, k: int) -> Command:
         """Algorithm 1, lines 2-5: state ``x (6,)`` (m, m/s), yaw ``psi`` (rad), step index ``k``."""
         x = np.asarray(x, dtype=float)
@@ -167,7 +181,7 @@ class TubeController:
         x_tilde = x - x_ref
         compensation = np.zeros(3) if self.observer is None else self.observer.update(x_tilde)
         start = time.perf_counter()
-        sol = self.solver.solve(x_tilde, self._rhs, self.design.eps_f)
+        sol = self.solver.solve(x_tilde, self._parameter(k), self.design.eps_f)
         solve_us = 1e6 * (time.perf_counter() - start)
         self.statuses[sol.status] += 1
         self.last = sol

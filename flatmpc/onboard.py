@@ -126,8 +126,17 @@ def _step_data_header(design: TubeDesign) -> str:
 
 
 def generate_step(design: TubeDesign, out_dir: str | Path) -> Path:
-    """Write the solver (:func:`flatmpc.codegen.generate`) and the step sources for ``design``."""
-    out = codegen.generate(build_condensed(design), out_dir)
+    """Write the solver (:func:`flatmpc.codegen.generate`) and the step sources for ``design``.
+
+    A design with a state box (``[tuning] state_box``) is refused: the step gets only the current
+    reference sample, and the box's right-hand side needs the reference over the horizon."""
+    qp = build_condensed(design)
+    if qp.m_s:
+        raise CodegenError(
+            "the onboard step does not support [tuning] state_box (its right-hand side needs the "
+            "reference over the horizon); remove it for flatmpc.onboard / make embedded"
+        )
+    out = codegen.generate(qp, out_dir)
     (out / STEP_DATA).write_text(_step_data_header(design))
     core = resources.files("flatmpc") / "csrc"
     for name in (STEP_SOURCE, STEP_HEADER):

@@ -418,7 +418,7 @@ static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *s
 
 /* The fast exit: z = 0 is the exact optimum iff b >= 0 on every row, i.e. x~ in Z (eq. 23b, the
  * Z rows alone: b_i = Z_b_i + a_i . x~ with the unit rows a_i of A, which touch x*_0 only) and
- * 0 in V* (vstar_rhs >= 0, eq. 23c); the ellipsoid holds at 0 and the KKT conditions hold with
+ * 0 in V* and in the state box (vstar_rhs >= 0, eq. 23c and flatmpc.mpc: b = vstar_rhs there); the ellipsoid holds at 0 and the KKT conditions hold with
  * every multiplier 0 (H z = 0). Along closed-loop trajectories this is the common step. */
 static int origin_is_optimal(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs) {
     for (int i = 0; i < FLATMPC_NV_ROWS; ++i)

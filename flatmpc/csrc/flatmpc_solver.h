@@ -45,7 +45,8 @@ typedef enum {
     FLATMPC_DIM_NX = 2,        /* state size (6)                        */
     FLATMPC_DIM_NU = 3,        /* input size (3)                        */
     FLATMPC_DIM_HORIZON = 4,   /* prediction horizon N                  */
-    FLATMPC_DIM_NV_ROWS = 5,   /* rows of V* per stage (len vstar_rhs)  */
+    FLATMPC_DIM_NV_ROWS = 5,   /* len vstar_rhs: V* rows of a stage,    */
+                               /* then the state box's rows per stage   */
     FLATMPC_DIM_PLAN_LEN = 6   /* 6 (N + 1): nominal state plan         */
 } flatmpc_dim_index;
 
@@ -131,8 +132,9 @@ void flatmpc_init(flatmpc_workspace *ws);
  * one DAQP solve, charged likewise with DAQP's iterations (flatmpc_casadi_solver.c). */
 void flatmpc_set_budget(flatmpc_workspace *ws, int steps);
 
-/* Solve eqs. 22-23 for the measured error x_tilde (6,) and the V* right-hand side
- * vstar_rhs (FLATMPC_NV_ROWS,), terminal level eps_f > 0. warm (flatmpc_warm_start) chooses
+/* Solve eqs. 22-23 for the measured error x_tilde (6,) and the runtime right-hand side
+ * vstar_rhs (FLATMPC_NV_ROWS,): that of V* (eq. 23c), then, for a design with a state box, that
+ * of each stage's box rows (flatmpc.mpc.CondensedQCQP.parameter); terminal level eps_f > 0. warm (flatmpc_warm_start) chooses
  * the start; without a previous optimal solve every start is cold. Returns sol->status. */
 int flatmpc_solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
                   flatmpc_real eps_f, int warm, flatmpc_solution *sol);

@@ -118,13 +118,14 @@ class ExactReference:
         key = vstar_rhs.tobytes()
         if key not in self._r_v:
             qp = self.qp
-            rows = slice(qp.m_z, qp.m_z + qp.m_v)
-            self._r_v[key] = self._box_radius(qp.A[rows, 6:9], vstar_rhs)
+            rows = slice(qp.m_z, qp.m_z + qp.m_v)  # the state box only shrinks the polytope
+            self._r_v[key] = self._box_radius(qp.A[rows, 6:9], vstar_rhs[: qp.m_v])
         r_x = float(np.linalg.norm(x_tilde)) + self._r_z
         return float(np.sqrt(r_x**2 + self.qp.N * self._r_v[key] ** 2))
 
     def solve(self, x_tilde: ArrayLike, vstar_rhs: ArrayLike, eps_f: float) -> MpcSolution:
-        """Certified answer for ``x~ (6,)``, ``vstar_rhs (m_v,)``, ``eps_f``; ``solve_us`` is wall time."""
+        """Certified answer for ``x~ (6,)``, ``vstar_rhs`` (the runtime right-hand side, ``(m_p,)``:
+        :meth:`~flatmpc.mpc.CondensedQCQP.parameter`), ``eps_f``; ``solve_us`` is wall time."""
         start = time.perf_counter()
         x = np.asarray(x_tilde, dtype=float)
         v = np.asarray(vstar_rhs, dtype=float)

@@ -23,11 +23,11 @@ class CasadiSolver:
     name = "casadi_python"
 
     def __init__(self, design: TubeDesign, qp: CondensedQCQP) -> None:
-        N, m_v = design.horizon, qp.m_v
+        N, m_v, m_s = design.horizon, qp.m_v, qp.m_s
         X = ca.SX.sym("x", 6, N + 1)
         V = ca.SX.sym("v", 3, N)
         x_tilde = ca.SX.sym("x_tilde", 6)
-        rhs = ca.SX.sym("vstar_rhs", m_v)
+        rhs = ca.SX.sym("rhs", qp.m_p)  # [vstar_rhs, box_rhs] (flatmpc.mpc.CondensedQCQP.parameter)
         eps_f = ca.SX.sym("eps_f")
         Q, R, P = (ca.DM(m) for m in (design.Q, design.R, design.P))
         Ad, Bd = ca.DM(design.A), ca.DM(design.B)
@@ -36,9 +36,13 @@ class CasadiSolver:
         g, lbg, ubg = [], [], []
         for i in range(N):
             cost += ca.bilin(Q, X[:, i], X[:, i]) + ca.bilin(R, V[:, i], V[:, i])
-            g += [X[:, i + 1] - (Ad @ X[:, i] + Bd @ V[:, i]), G @ V[:, i] - rhs]  # (23a), (23c)
+            g += [X[:, i + 1] - (Ad @ X[:, i] + Bd @ V[:, i]), G @ V[:, i] - rhs[:m_v]]  # (23a), (23c)
             lbg += [0.0] * 6 + [-np.inf] * m_v
             ubg += [0.0] * 6 + [0.0] * m_v
+        for i in range(N + 1 if m_s else 0):  # the state box, stage by stage (flatmpc.mpc)
+            g += [ca.DM(qp.S) @ X[:, i] - rhs[m_v + m_s * i : m_v + m_s * (i + 1)]]
+            lbg += [-np.inf] * m_s
+            ubg += [0.0] * m_s
         g += [ca.DM(Zs.A) @ (x_tilde - X[:, 0]) - ca.DM(Zs.b)]  # (23b)
         lbg += [-np.inf] * Zs.A.shape[0]
         ubg += [0.0] * Zs.A.shape[0]

@@ -27,7 +27,7 @@ class CvxpyClarabelSolver:
         self._cp = cp
         self.qp = qp
         self._z = cp.Variable(qp.n)
-        self._p = cp.Parameter(6 + qp.m_v)
+        self._p = cp.Parameter(6 + qp.m_p)
         self._radius = cp.Parameter(nonneg=True)
         H = cp.psd_wrap(0.5 * (qp.H + qp.H.T))
         constraints = [qp.A @ self._z <= qp.b0 + qp.Bp @ self._p, cp.norm(qp.L @ self._z) <= self._radius]
