@@ -14,7 +14,7 @@ off) the controller applies ``v = v_ref + K x~`` saturated into the *full* set `
 the solver reports anything but OPTIMAL outside recovery, the fallback is ``v~ = lambda K x~``
 with the largest ``lambda in [0, 1]`` keeping it in ``V~`` (eq. 21b), so ``v`` stays in
 ``V_c^ref (+) V~``, inside ``V_c^in``; the C step (``flatmpc_controller_step``) applies the same
-law. Each fallback is counted and logged.
+law, and the recovery law too. Each fallback is counted and logged.
 
 Why it leaves the guarantees under ``W`` untouched: it can start only at a step whose
 predecessor had a plan whose one-step tube (eq. 26) the error has left, and that tube holds
@@ -82,7 +82,7 @@ def saturate_into(base: Array, dv: Array, V: Polytope) -> Array:
 
 def without_recovery(design: TubeDesign) -> TubeDesign:
     """``design`` with the recovery law off (``recovery_level = 0``): Algorithm 1 and the fallback
-    of eq. 21b only, the law the C step ``flatmpc_controller_step`` runs."""
+    of eq. 21b only (the C step ``flatmpc_controller_step`` follows ``recovery_level`` likewise)."""
     tuning = replace(design.config.tuning, recovery_level=0.0)
     return replace(design, config=replace(design.config, tuning=tuning))
 

@@ -43,7 +43,7 @@ import numpy as np
 from flatmpc import onboard
 from flatmpc.codegen import CodegenError, _c_array
 from flatmpc.config import default_config
-from flatmpc.controller import TubeController, without_recovery
+from flatmpc.controller import TubeController
 from flatmpc.errors import EmbeddedToolchainError, FlatmpcError
 from flatmpc.flatness import Array
 from flatmpc.plant import Plant
@@ -114,7 +114,7 @@ def closed_loop_records(design: TubeDesign, library: Path, steps: int, seed: int
     """
     config = design.config
     ref = by_name("circle", config)
-    controller = TubeController(without_recovery(design), ref, library=library)  # the C step's law
+    controller = TubeController(design, ref, library=library)  # the C step's law, recovery included
     yaw = SinusoidalYaw(amplitude=0.5, period=10.0)
     rng = np.random.default_rng(seed)
     w_max = np.asarray(config.disturbance.w_max, dtype=float)

@@ -34,6 +34,7 @@ from flatmpc.mpc import build_condensed
 from flatmpc.reference import Reference, by_name
 from flatmpc.status import SolveStatus
 from flatmpc.synthesis import TubeDesign, load, synthesize
+from flatmpc.tube import TUBE_TOL
 
 STEP_SOURCE = "flatmpc_step.c"
 STEP_HEADER = "flatmpc_step.h"
@@ -107,12 +108,24 @@ def _step_data_header(design: TubeDesign) -> str:
             f"#define FLATMPC_STEP_TS {design.ts!r}   /* s */\n",
             f"#define FLATMPC_STEP_G {g!r}   /* m/s^2 */\n",
             f"#define FLATMPC_STEP_EPS_F {design.eps_f!r}   /* terminal level (Prop. 2) */\n",
-            f"#define FLATMPC_STEP_VT_ROWS {design.V_tilde.A.shape[0]}\n\n",
+            f"#define FLATMPC_STEP_VT_ROWS {design.V_tilde.A.shape[0]}\n",
+            f"#define FLATMPC_STEP_VIN_ROWS {design.V_in.A.shape[0]}\n",
+            f"#define FLATMPC_STEP_Z_ROWS {design.Z.A.shape[0]}\n",
+            f"#define FLATMPC_STEP_RECOVERY_LEVEL {design.config.tuning.recovery_level!r}   /* 0: off */\n",
+            f"#define FLATMPC_STEP_TUBE_TOL {TUBE_TOL!r}   /* flatmpc.tube.TUBE_TOL */\n\n",
             "/* K (3, 6) row-major, the tube gain of eq. 24 */\n",
             _c_array("flatmpc_real", "flatmpc_step_K", design.K),
             "/* V~ = {v : A v <= b} (eq. 21b): A (rows, 3) row-major, b (rows,) */\n",
             _c_array("flatmpc_real", "flatmpc_step_Vt_A", design.V_tilde.A),
             _c_array("flatmpc_real", "flatmpc_step_Vt_b", design.V_tilde.b),
+            "/* the recovery law: A_d (6, 6), B_d (6, 3) row-major (eq. 18); Z = {A e <= b} (unit rows);\n"
+            " * V_c^in = {A v <= b} (eq. 7) */\n",
+            _c_array("flatmpc_real", "flatmpc_step_Ad", design.A),
+            _c_array("flatmpc_real", "flatmpc_step_Bd", design.B),
+            _c_array("flatmpc_real", "flatmpc_step_Z_A", design.Z.A),
+            _c_array("flatmpc_real", "flatmpc_step_Z_b", design.Z.b),
+            _c_array("flatmpc_real", "flatmpc_step_Vin_A", design.V_in.A),
+            _c_array("flatmpc_real", "flatmpc_step_Vin_b", design.V_in.b),
             "/* right-hand side of V* (eq. 23c), the vstar_rhs argument of flatmpc_solve */\n",
             _c_array("flatmpc_real", "flatmpc_step_vstar_rhs", design.V_star.b),
             "/* outer bound of the errors x~ at which eqs. 22-23 are feasible (with this V* and eps_f):\n"
@@ -175,6 +188,7 @@ def _command_struct(real: type[ctypes.c_double] | type[ctypes.c_float]) -> type[
         ("status", ctypes.c_int),
         ("fallback", ctypes.c_int),
         ("iterations", ctypes.c_int),
+        ("recovery", ctypes.c_int),
     ]
     return type("FlatmpcCommand", (ctypes.Structure,), {"_fields_": fields})
 
@@ -257,6 +271,7 @@ class CompiledStep:
             status=SolveStatus(cmd.status),
             iterations=int(cmd.iterations),
             fallback=bool(cmd.fallback),
+            recovery=bool(cmd.recovery),
         )
 
 

@@ -114,31 +114,65 @@ def test_float_build_matches_the_exact_arbiter(built: Path, circle_design: TubeD
     assert judged[SolveStatus.OPTIMAL] > 10 and judged[SolveStatus.INFEASIBLE] >= 5
 
 
-def test_c_step_matches_tube_controller(built: Path, circle_design: TubeDesign, circle: Reference) -> None:
-    """Same statuses, fallbacks and commands (1e-9) as TubeController, with yaw and a kick."""
-    d = circle_design
-    step = onboard.CompiledStep(built, d)
-    python = TubeController(without_recovery(d), circle, library=built)
+@pytest.mark.parametrize("recovery", [True, False])
+def test_c_step_matches_tube_controller(
+    built: Path, circle_design: TubeDesign, circle: Reference, recovery: bool, tmp_path: Path
+) -> None:
+    """Same statuses, fallbacks, recoveries and commands (1e-9) as TubeController, with yaw and a
+    kick; with the recovery law (the default) and without it (a step built for recovery_level 0)."""
+    d = circle_design if recovery else without_recovery(circle_design)
+    if not recovery:
+        onboard.generate_step(d, tmp_path)
+        onboard.build_step(tmp_path, "double")
+    step = onboard.CompiledStep(built if recovery else tmp_path, d)
+    python = TubeController(d, circle, library=built)
     rng = np.random.default_rng(8)
     plant = Plant(circle.x_ref[0] + rng.uniform(-0.05, 0.05, 6), g=d.config.model.g)
     yaw = SinusoidalYaw(amplitude=0.5, period=6.0)
     w_max = np.asarray(d.config.disturbance.w_max)
-    fallbacks = optimal = 0
+    fallbacks = optimal = recoveries = 0
     for k in range(80):
         psi = yaw(k * d.ts)
         x = plant.x.copy()
         x_ref, v_ref = python.reference_at(k)
         a = python.step(x, psi, k)
         b = step.step(x, x_ref, v_ref, psi)
-        assert a.status == b.status and a.fallback == b.fallback, k
+        assert a.status == b.status and a.fallback == b.fallback and a.recovery == b.recovery, k
         np.testing.assert_allclose([b.T, b.phi, b.theta], [a.T, a.phi, a.theta], rtol=0, atol=DOUBLE_STEP_TOL)
         np.testing.assert_allclose(b.v, a.v, rtol=0, atol=DOUBLE_STEP_TOL)
         fallbacks += a.fallback
         optimal += a.status.ok
+        recoveries += a.recovery
         plant.step([a.T, a.phi, a.theta], psi, d.ts, w=draw_disturbance("uniform", w_max, rng))
         if k == 30:
             plant.x[1::2] += 2.0  # thrown out of the feasible region: fallbacks until it recovers
-    assert fallbacks >= 2 and optimal >= 60
+    assert optimal >= 60 and (recoveries >= 2 if recovery else fallbacks >= 2 and recoveries == 0)
+
+
+def test_c_step_matches_tube_controller_under_pushes(
+    built: Path, circle_design: TubeDesign, circle: Reference
+) -> None:
+    """A push episode (world-frame accelerations up to 2 m/s^2 redrawn every ts, as `flatmpc sim
+    --push 2`, on the mismatched plant) that starts and ends the recovery law several times: the C
+    step and TubeController agree at every step."""
+    d = circle_design
+    step = onboard.CompiledStep(built, d)
+    python = TubeController(d, circle, library=built)
+    rng = np.random.default_rng(21)
+    plant = Plant(circle.x_ref[0].copy(), g=d.config.model.g, drag=(0.4, 0.4, 0.5), tau=0.1)
+    entries = recovering = 0
+    for k in range(len(circle)):
+        x = plant.x.copy()
+        x_ref, v_ref = python.reference_at(k)
+        a = python.step(x, 0.0, k)
+        b = step.step(x, x_ref, v_ref, 0.0)
+        assert (a.status, a.fallback, a.recovery) == (b.status, b.fallback, b.recovery), k
+        np.testing.assert_allclose(b.v, a.v, rtol=0, atol=DOUBLE_STEP_TOL)
+        np.testing.assert_allclose([b.T, b.phi, b.theta], [a.T, a.phi, a.theta], rtol=0, atol=DOUBLE_STEP_TOL)
+        entries += a.recovery and not recovering
+        recovering = a.recovery
+        plant.step([a.T, a.phi, a.theta], 0.0, d.ts, push=rng.uniform(-2.0, 2.0, 3))
+    assert entries >= 3 and entries == python.recoveries
 
 
 def test_float_step_follows_the_double_step(

@@ -16,6 +16,13 @@
 #endif
 /* rows of V~ whose K x~ component is below this count as not limiting lambda (as controller.py) */
 #define FALLBACK_ROW_TOL FLATMPC_R(1e-12)
+/* tolerance of the one-step tube check of the recovery trigger (flatmpc.tube.TUBE_TOL in double;
+ * in float the rounding of x~ - x~*_{1|k-1}, |x~| <= 10, with a margin) */
+#ifdef FLATMPC_SINGLE
+#define TUBE_TOL FLATMPC_R(1e-5)
+#else
+#define TUBE_TOL FLATMPC_R(FLATMPC_STEP_TUBE_TOL)
+#endif
 /* c' x~ must exceed the outer bound h by this (m, m/s) before the step calls x~ infeasible
  * without a solve: the rounding of c' x~ (|x~| <= 10) with a wide margin, per precision */
 #ifdef FLATMPC_SINGLE
@@ -58,18 +65,72 @@ static void gain(const flatmpc_real *e, flatmpc_real *out) {
     }
 }
 
-/* The fallback: lambda K x~, lambda = min(1, min over rows with a_i > tol of b_i / a_i),
- * a = A~ K x~, clipped at 0 (eq. 21b). */
-static void fallback(const flatmpc_real *x_tilde, flatmpc_real *v_tilde) {
-    flatmpc_real v[NU], lam = FLATMPC_R(1.0);
-    gain(x_tilde, v);
-    for (int r = 0; r < FLATMPC_STEP_VT_ROWS; ++r) {
-        const flatmpc_real *a = flatmpc_step_Vt_A + r * NU;
-        const flatmpc_real ar = a[0] * v[0] + a[1] * v[1] + a[2] * v[2];
-        if (ar > FALLBACK_ROW_TOL && flatmpc_step_Vt_b[r] / ar < lam) lam = flatmpc_step_Vt_b[r] / ar;
+/* The largest lambda in [0, 1] with p + lambda d in {v : A v <= b} (rows of A (rows, 3)), p inside:
+ * min(1, min over rows with a_i = A_i d > tol of (b_i - A_i p) / a_i), clipped at 0; as
+ * controller.largest_step, the one law of the fallback and the recovery. */
+static flatmpc_real largest_step(const flatmpc_real *p, const flatmpc_real *d, const flatmpc_real *A,
+                                 const flatmpc_real *b, int rows) {
+    flatmpc_real lam = FLATMPC_R(1.0);
+    for (int r = 0; r < rows; ++r) {
+        const flatmpc_real *a = A + r * NU;
+        const flatmpc_real ar = a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+        if (!(ar > FALLBACK_ROW_TOL)) continue;
+        const flatmpc_real room = b[r] - (a[0] * p[0] + a[1] * p[1] + a[2] * p[2]);
+        if (room / ar < lam) lam = room / ar;
     }
-    if (lam < FLATMPC_R(0.0)) lam = FLATMPC_R(0.0);
+    return lam < FLATMPC_R(0.0) ? FLATMPC_R(0.0) : lam;
+}
+
+/* The fallback: lambda K x~ with the largest lambda in [0, 1] keeping it in V~ (eq. 21b). */
+static void fallback(const flatmpc_real *x_tilde, flatmpc_real *v_tilde) {
+    static const flatmpc_real origin[NU] = {FLATMPC_R(0.0), FLATMPC_R(0.0), FLATMPC_R(0.0)};
+    flatmpc_real v[NU];
+    gain(x_tilde, v);
+    const flatmpc_real lam = largest_step(origin, v, flatmpc_step_Vt_A, flatmpc_step_Vt_b, FLATMPC_STEP_VT_ROWS);
     for (int i = 0; i < NU; ++i) v_tilde[i] = lam * v[i];
+}
+
+/* The recovery law: v = v_ref + K x~ saturated into the full V_c^in, height first
+ * (controller.saturate_into): the vertical part by the largest step from v_ref, then the
+ * horizontal part by the largest step from there. v_ref lies in V_c^ref, inside V_c^in. */
+static void recovery(const flatmpc_real *x_tilde, const flatmpc_real *v_ref, flatmpc_real *v) {
+    flatmpc_real k_x[NU];
+    gain(x_tilde, k_x);
+    const flatmpc_real vertical[NU] = {FLATMPC_R(0.0), FLATMPC_R(0.0), k_x[2]};
+    const flatmpc_real lam_z = largest_step(v_ref, vertical, flatmpc_step_Vin_A, flatmpc_step_Vin_b,
+                                            FLATMPC_STEP_VIN_ROWS);
+    for (int i = 0; i < NU; ++i) v[i] = v_ref[i] + lam_z * vertical[i];
+    const flatmpc_real horizontal[NU] = {k_x[0], k_x[1], FLATMPC_R(0.0)};
+    const flatmpc_real lam_h = largest_step(v, horizontal, flatmpc_step_Vin_A, flatmpc_step_Vin_b,
+                                            FLATMPC_STEP_VIN_ROWS);
+    for (int i = 0; i < NU; ++i) v[i] += lam_h * horizontal[i];
+}
+
+/* 1 if e (6,) is in scale Z (+ tol on each unit row): Z_A e <= scale Z_b + tol */
+static int in_scaled_z(const flatmpc_real *e, flatmpc_real scale, flatmpc_real tol) {
+    for (int r = 0; r < FLATMPC_STEP_Z_ROWS; ++r) {
+        const flatmpc_real *a = flatmpc_step_Z_A + r * NX;
+        flatmpc_real s = FLATMPC_R(0.0);
+        for (int j = 0; j < NX; ++j) s += a[j] * e[j];
+        if (s > scale * flatmpc_step_Z_b[r] + tol) return 0;
+    }
+    return 1;
+}
+
+/* Enter recovery when x~ leaves the tube the last step predicted, x~ - x~*_{1|k-1} outside
+ * rho Z (only after a step with a plan); leave it once x~ is back in Z. As
+ * TubeController._recovery_mode; rho = FLATMPC_STEP_RECOVERY_LEVEL, 0: never. */
+static int recovery_mode(flatmpc_controller *c, const flatmpc_real *x_tilde) {
+    const flatmpc_real rho = FLATMPC_R(FLATMPC_STEP_RECOVERY_LEVEL);
+    if (!(rho > FLATMPC_R(0.0))) return 0;
+    if (c->recovering) {
+        c->recovering = !in_scaled_z(x_tilde, FLATMPC_R(1.0), FLATMPC_R(0.0));
+    } else if (c->has_tube) {
+        flatmpc_real e[NX];
+        for (int i = 0; i < NX; ++i) e[i] = x_tilde[i] - c->tube_center[i];
+        c->recovering = !in_scaled_z(e, rho, TUBE_TOL);
+    }
+    return c->recovering;
 }
 
 /* u = phi_psi(v) of eq. 4: T = ||v + g e3||, phi = asin((v1 s - v2 c) / T) (clipped to
@@ -101,22 +162,36 @@ int flatmpc_controller_step(flatmpc_controller *c, const flatmpc_real *x, const 
         st = flatmpc_solve(&c->ws, x_tilde, flatmpc_step_vstar_rhs, FLATMPC_R(FLATMPC_STEP_EPS_F),
                            FLATMPC_WARM_SHIFTED, &c->sol);
     }
+    const int recovering = recovery_mode(c, x_tilde);
     cmd->status = st;
     cmd->iterations = c->sol.iterations;
     cmd->fallback = st != FLATMPC_OPTIMAL;
-    if (st == FLATMPC_OPTIMAL) {
+    cmd->recovery = recovering;
+    c->has_tube = st == FLATMPC_OPTIMAL && !recovering;
+    if (c->has_tube) {
         flatmpc_real e[NX], k_e[NU];
         for (int i = 0; i < NX; ++i) e[i] = x_tilde[i] - c->sol.x0[i];
         gain(e, k_e);
         for (int i = 0; i < NU; ++i) v_tilde[i] = c->sol.v0[i] + k_e[i]; /* eq. 24 */
         memcpy(cmd->x_nominal, c->sol.x0, sizeof(cmd->x_nominal));
         memcpy(cmd->v_nominal, c->sol.v0, sizeof(cmd->v_nominal));
+        for (int i = 0; i < NX; ++i) { /* x~*_{1|k} = A_d x~*_k + B_d v~*_k: the next step's tube */
+            flatmpc_real s = FLATMPC_R(0.0);
+            for (int j = 0; j < NX; ++j) s += flatmpc_step_Ad[i * NX + j] * c->sol.x0[j];
+            for (int j = 0; j < NU; ++j) s += flatmpc_step_Bd[i * NU + j] * c->sol.v0[j];
+            c->tube_center[i] = s;
+        }
+        for (int i = 0; i < NU; ++i) cmd->v[i] = v_ref[i] + v_tilde[i];
     } else {
-        fallback(x_tilde, v_tilde);
+        if (recovering) {
+            recovery(x_tilde, v_ref, cmd->v);
+        } else {
+            fallback(x_tilde, v_tilde);
+            for (int i = 0; i < NU; ++i) cmd->v[i] = v_ref[i] + v_tilde[i];
+        }
         for (int i = 0; i < NX; ++i) cmd->x_nominal[i] = NAN;
         for (int i = 0; i < NU; ++i) cmd->v_nominal[i] = NAN;
     }
-    for (int i = 0; i < NU; ++i) cmd->v[i] = v_ref[i] + v_tilde[i];
     if (phi_psi(cmd->v, psi, cmd) != 0) {
         cmd->T = cmd->phi = cmd->theta = FLATMPC_R(0.0);
         return -1;

@@ -11,7 +11,11 @@
  *        or, when the solve is not OPTIMAL (infeasible, budget hit, numerical failure), the
  *        fallback v~ = lambda K x~ with the largest lambda in [0, 1] keeping v~ in
  *        V~ = V_c^in (-) V_c^ref (eq. 21b), as flatmpc.controller.TubeController
- *     u = (T, phi, theta) = phi_psi(v_ref + v~)                      (eq. 4)
+ *     recovery law (not in the paper, as TubeController): when x~ has left the tube the last
+ *        step predicted, x~ - x~*_{1|k-1} outside rho Z (rho = [tuning] recovery_level, 0: off;
+ *        impossible for w in W), v = v_ref + K x~ saturated into the full V_c^in, height first,
+ *        replaces both laws until x~ is back in Z (cmd->recovery = 1, no nominal plan)
+ *     u = (T, phi, theta) = phi_psi(v)                               (eq. 4)
  * The design's K, V~, V* and eps_f come from the generated flatmpc_step_data.h
  * (flatmpc.onboard). No allocation; the controller is a plain struct owned by the caller.
  */
@@ -34,14 +38,18 @@ typedef struct {
     int status;                          /* flatmpc_status of the solve                     */
     int fallback;                        /* 1 when the fallback law produced the command    */
     int iterations;                      /* active-set steps of the solve                   */
+    int recovery;                        /* 1 when the recovery law produced the command    */
 } flatmpc_command;
 
 typedef struct {
     flatmpc_workspace ws;   /* the solver's workspace (warm start between steps) */
     flatmpc_solution sol;   /* the last solve                                   */
+    int recovering;         /* the recovery law is acting                       */
+    int has_tube;           /* the last step had a plan: tube_center is its tube */
+    flatmpc_real tube_center[FLATMPC_NX]; /* x~*_{1|k-1} = A_d x~*_{k-1} + B_d v~*_{k-1} */
 } flatmpc_controller;
 
-/* Prepare a controller: no warm start, the budget FLATMPC_STEP_BUDGET (flatmpc_step.c; change
+/* Prepare a controller: no warm start, no previous tube, not recovering, the budget FLATMPC_STEP_BUDGET (flatmpc_step.c; change
  * it afterwards with flatmpc_set_budget(&c->ws, steps)). */
 void flatmpc_controller_init(flatmpc_controller *c);
 
