@@ -152,15 +152,16 @@ def test_c_step_matches_tube_controller(
 def test_c_step_matches_tube_controller_under_pushes(
     built: Path, circle_design: TubeDesign, circle: Reference
 ) -> None:
-    """A push episode (world-frame accelerations up to 2 m/s^2 redrawn every ts, as `flatmpc sim
-    --push 2`, on the mismatched plant) that starts and ends the recovery law several times: the C
-    step and TubeController agree at every step."""
+    """A push episode (world-frame accelerations up to 0.5 m/s^2, about 5 W, redrawn every ts, as
+    `flatmpc sim --push 0.5`, on the mismatched plant) that starts and ends the recovery law many
+    times: the C step and TubeController agree at every step. (At --push 2 the law acts on nearly
+    every step, which tests the trigger less.)"""
     d = circle_design
     step = onboard.CompiledStep(built, d)
     python = TubeController(d, circle, library=built)
     rng = np.random.default_rng(21)
     plant = Plant(circle.x_ref[0].copy(), g=d.config.model.g, drag=(0.4, 0.4, 0.5), tau=0.1)
-    entries = recovering = 0
+    entries = recovering = in_recovery = 0
     for k in range(len(circle)):
         x = plant.x.copy()
         x_ref, v_ref = python.reference_at(k)
@@ -171,8 +172,10 @@ def test_c_step_matches_tube_controller_under_pushes(
         np.testing.assert_allclose([b.T, b.phi, b.theta], [a.T, a.phi, a.theta], rtol=0, atol=DOUBLE_STEP_TOL)
         entries += a.recovery and not recovering
         recovering = a.recovery
-        plant.step([a.T, a.phi, a.theta], 0.0, d.ts, push=rng.uniform(-2.0, 2.0, 3))
-    assert entries >= 3 and entries == python.recoveries
+        in_recovery += a.recovery
+        plant.step([a.T, a.phi, a.theta], 0.0, d.ts, push=rng.uniform(-0.5, 0.5, 3))
+    assert entries >= 10 and entries == python.recoveries
+    assert 20 <= in_recovery <= len(circle) - 20  # both laws fly long stretches
 
 
 def test_float_step_follows_the_double_step(
