@@ -21,7 +21,7 @@ from scipy import optimize
 from flatmpc import casadi_codegen, codegen
 from flatmpc.config import Config, merge
 from flatmpc.errors import CodegenError, ConfigError
-from flatmpc.mpc import CondensedQCQP, build_condensed
+from flatmpc.mpc import CondensedQCQP, build_condensed, terminal_fits_box
 from flatmpc.onboard import generate_step
 from flatmpc.solvers.arbiter import ExactReference
 from flatmpc.solvers.casadi_ipopt import CasadiSolver
@@ -178,3 +178,26 @@ def test_a_binding_box_changes_the_plan(boxed: TubeDesign, design: TubeDesign, q
 def test_onboard_step_refuses_a_box(boxed: TubeDesign, tmp_path: Path) -> None:
     with pytest.raises(CodegenError, match="state_box"):
         generate_step(boxed, tmp_path)
+
+
+def test_terminal_fits_box_is_the_support_of_E_f_plus_Z(boxed: TubeDesign) -> None:
+    """``x_ref (+) E_f (+) Z`` inside the box; the depth of ``E_f`` below its centre found here by
+    SLSQP (``max -x_z`` s.t. ``x' P x <= eps_f``)."""
+    P, eps = boxed.P, boxed.eps_f
+    res = optimize.minimize(
+        lambda x: x[4],
+        np.full(6, 0.01),
+        constraints=[{"type": "ineq", "fun": lambda x: eps - x @ P @ x}],
+        method="SLSQP",
+        options={"ftol": 1e-12},
+    )
+    reach = -float(res.fun)
+    floor = FLOOR + z_halfwidth(boxed, 4, -1.0)
+    clear = np.zeros((1, 6))
+    clear[0, 0] = -10.0  # far from the wall (x has no lower side)
+    clear[0, 4] = floor + 1.001 * reach
+    assert terminal_fits_box(boxed, clear)
+    clear[0, 4] = floor + 0.999 * reach
+    assert not terminal_fits_box(boxed, clear)
+    clear[0, 4], clear[0, 0] = 10.0, WALL  # far above the floor, on the wall: x_hi fails
+    assert not terminal_fits_box(boxed, clear)
