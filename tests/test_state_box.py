@@ -32,14 +32,14 @@ from flatmpc.status import SolveStatus
 from flatmpc.synthesis import TubeDesign, synthesize
 
 FLOOR, WALL = 0.0, 0.4  # m: z >= 0 and x <= 0.4
-BOX = [-math.inf, WALL, -math.inf, math.inf, FLOOR, math.inf]
+BOX = (-math.inf, WALL, -math.inf, math.inf, FLOOR, math.inf)
 V0_TOL = 1e-5  # m/s^2
 BOX_TOL = 1e-6  # m
 
 
 @pytest.fixture(scope="module")
 def boxed(config: Config) -> TubeDesign:
-    return synthesize(replace(config, tuning=replace(config.tuning, state_box=tuple(BOX))))
+    return synthesize(replace(config, tuning=replace(config.tuning, state_box=BOX)))
 
 
 @pytest.fixture(scope="module")
