@@ -95,6 +95,31 @@ def feasible_set_bounds(design: TubeDesign, C: Array) -> Array:
     return np.array(bounds)
 
 
+def _z_rows_by_axis(design: TubeDesign) -> str:
+    """``Z = {A e <= b}`` (unit rows) for the C step as the product of its axes (x, y, z): the rows
+    of axis ``a`` touch only ``e[2a], e[2a+1]``, so each is stored as its 2 nonzero values (a third
+    of the flash of the full rows)."""
+    A, b = design.Z.A, design.Z.b
+    axis = np.array([int(np.flatnonzero(row)[0]) // 2 for row in A])
+    block = np.zeros_like(A)
+    for a in range(3):
+        block[axis == a, 2 * a : 2 * a + 2] = A[axis == a, 2 * a : 2 * a + 2]
+    if not (np.array_equal(block, A) and np.all(np.diff(axis) >= 0)):
+        raise CodegenError("Z is not a product of per-axis sets with its rows ordered by axis")
+    start = np.searchsorted(axis, np.arange(4))
+    pairs = np.array([A[r, 2 * axis[r] : 2 * axis[r] + 2] for r in range(len(A))])
+    return "".join(
+        [
+            "/* Z = {A e <= b} (unit rows) by axis: rows Z_start[a]..Z_start[a+1] of axis a hold\n"
+            " * the coefficients of e[2a], e[2a+1] (Z_A2 (rows, 2) row-major) */\n",
+            f"#define FLATMPC_STEP_Z_ROWS {len(A)}\n",
+            _c_array("int", "flatmpc_step_Z_start", start),
+            _c_array("flatmpc_real", "flatmpc_step_Z_A2", pairs),
+            _c_array("flatmpc_real", "flatmpc_step_Z_b", b),
+        ]
+    )
+
+
 def _step_data_header(design: TubeDesign) -> str:
     g = design.config.model.g
     C = outer_directions()
@@ -110,7 +135,6 @@ def _step_data_header(design: TubeDesign) -> str:
             f"#define FLATMPC_STEP_EPS_F {design.eps_f!r}   /* terminal level (Prop. 2) */\n",
             f"#define FLATMPC_STEP_VT_ROWS {design.V_tilde.A.shape[0]}\n",
             f"#define FLATMPC_STEP_VIN_ROWS {design.V_in.A.shape[0]}\n",
-            f"#define FLATMPC_STEP_Z_ROWS {design.Z.A.shape[0]}\n",
             f"#define FLATMPC_STEP_RECOVERY_LEVEL {design.config.tuning.recovery_level!r}   /* 0: off */\n",
             f"#define FLATMPC_STEP_TUBE_TOL {TUBE_TOL!r}   /* flatmpc.tube.TUBE_TOL */\n\n",
             "/* K (3, 6) row-major, the tube gain of eq. 24 */\n",
@@ -118,12 +142,10 @@ def _step_data_header(design: TubeDesign) -> str:
             "/* V~ = {v : A v <= b} (eq. 21b): A (rows, 3) row-major, b (rows,) */\n",
             _c_array("flatmpc_real", "flatmpc_step_Vt_A", design.V_tilde.A),
             _c_array("flatmpc_real", "flatmpc_step_Vt_b", design.V_tilde.b),
-            "/* the recovery law: A_d (6, 6), B_d (6, 3) row-major (eq. 18); Z = {A e <= b} (unit rows);\n"
-            " * V_c^in = {A v <= b} (eq. 7) */\n",
+            "/* the recovery law: A_d (6, 6), B_d (6, 3) row-major (eq. 2); V_c^in = {A v <= b} (eq. 7) */\n",
             _c_array("flatmpc_real", "flatmpc_step_Ad", design.A),
             _c_array("flatmpc_real", "flatmpc_step_Bd", design.B),
-            _c_array("flatmpc_real", "flatmpc_step_Z_A", design.Z.A),
-            _c_array("flatmpc_real", "flatmpc_step_Z_b", design.Z.b),
+            _z_rows_by_axis(design),
             _c_array("flatmpc_real", "flatmpc_step_Vin_A", design.V_in.A),
             _c_array("flatmpc_real", "flatmpc_step_Vin_b", design.V_in.b),
             "/* right-hand side of V* (eq. 23c), the vstar_rhs argument of flatmpc_solve */\n",

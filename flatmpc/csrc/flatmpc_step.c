@@ -106,13 +106,14 @@ static void recovery(const flatmpc_real *x_tilde, const flatmpc_real *v_ref, fla
     for (int i = 0; i < NU; ++i) v[i] += lam_h * horizontal[i];
 }
 
-/* 1 if e (6,) is in scale Z (+ tol on each unit row): Z_A e <= scale Z_b + tol */
+/* 1 if e (6,) is in scale Z (+ tol on each unit row): Z_A e <= scale Z_b + tol, axis by axis */
 static int in_scaled_z(const flatmpc_real *e, flatmpc_real scale, flatmpc_real tol) {
-    for (int r = 0; r < FLATMPC_STEP_Z_ROWS; ++r) {
-        const flatmpc_real *a = flatmpc_step_Z_A + r * NX;
-        flatmpc_real s = FLATMPC_R(0.0);
-        for (int j = 0; j < NX; ++j) s += a[j] * e[j];
-        if (s > scale * flatmpc_step_Z_b[r] + tol) return 0;
+    for (int axis = 0; axis < 3; ++axis) {
+        for (int r = flatmpc_step_Z_start[axis]; r < flatmpc_step_Z_start[axis + 1]; ++r) {
+            const flatmpc_real *a = flatmpc_step_Z_A2 + 2 * r;
+            const flatmpc_real s = a[0] * e[2 * axis] + a[1] * e[2 * axis + 1];
+            if (s > scale * flatmpc_step_Z_b[r] + tol) return 0;
+        }
     }
     return 1;
 }
