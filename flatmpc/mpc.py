@@ -17,11 +17,12 @@ of every stage ``i = 0..N`` of the nominal plan must lie in the box shrunk by ``
 stage is too. Its right-hand side moves with the reference: it is part of the runtime parameter,
 ``p = [x~ (6), vstar_rhs (m_v), box_rhs (m_s (N+1))]`` (:meth:`CondensedQCQP.parameter`).
 What still holds (the trade): inputs stay in ``U`` (``V*`` is unchanged) and the one-step tube of
-eq. 26 is unchanged (it does not depend on the constraints). Recursive feasibility of eqs. 22-23
-(the shifted plan closed by ``K x*_N``) is kept only if the terminal set fits the box around every
-later reference sample, ``x_ref_j (+) E_f (+) Z`` inside the box in position for all ``j``
-(:func:`terminal_fits_box`): the shifted plan meets the stage boxes ``0..N-1`` by construction, and its
-new last state ``A_K x*_N`` lies in ``E_f``. Otherwise the problem may become infeasible, and the
+eq. 26 is unchanged (it does not depend on the constraints). The paper's argument for recursive
+feasibility of eqs. 22-23 (the shifted plan closed by ``K x*_N``) goes through when the terminal set
+fits the box around every later reference sample, ``x_ref_j (+) E_f (+) Z`` inside the box in
+position for all ``j`` (:func:`terminal_fits_box`): the shifted plan meets the stage boxes
+``0..N-1`` by construction, and its new last state ``A_K x*_N`` lies in ``E_f``. Without that
+condition the problem may become infeasible near the box (no guarantee either way), and then the
 fallback or the recovery law (which ignore the box) flies; beyond ``W`` the box alone keeps nothing.
 
 :func:`build_condensed` eliminates the states (``z = [x*_0, v*_0, ..., v*_{N-1}]``);
