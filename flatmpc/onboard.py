@@ -34,6 +34,7 @@ from flatmpc.mpc import build_condensed
 from flatmpc.reference import Reference, by_name
 from flatmpc.status import SolveStatus
 from flatmpc.synthesis import TubeDesign, load, synthesize
+from flatmpc.tube import TUBE_TOL
 
 STEP_SOURCE = "flatmpc_step.c"
 STEP_HEADER = "flatmpc_step.h"
@@ -94,6 +95,31 @@ def feasible_set_bounds(design: TubeDesign, C: Array) -> Array:
     return np.array(bounds)
 
 
+def _z_rows_by_axis(design: TubeDesign) -> str:
+    """``Z = {A e <= b}`` (unit rows) for the C step as the product of its axes (x, y, z): the rows
+    of axis ``a`` touch only ``e[2a], e[2a+1]``, so each is stored as its 2 nonzero values (a third
+    of the flash of the full rows)."""
+    A, b = design.Z.A, design.Z.b
+    axis = np.array([int(np.flatnonzero(row)[0]) // 2 for row in A])
+    block = np.zeros_like(A)
+    for a in range(3):
+        block[axis == a, 2 * a : 2 * a + 2] = A[axis == a, 2 * a : 2 * a + 2]
+    if not (np.array_equal(block, A) and np.all(np.diff(axis) >= 0)):
+        raise CodegenError("Z is not a product of per-axis sets with its rows ordered by axis")
+    start = np.searchsorted(axis, np.arange(4))
+    pairs = np.array([A[r, 2 * axis[r] : 2 * axis[r] + 2] for r in range(len(A))])
+    return "".join(
+        [
+            "/* Z = {A e <= b} (unit rows) by axis: rows Z_start[a]..Z_start[a+1] of axis a hold\n"
+            " * the coefficients of e[2a], e[2a+1] (Z_A2 (rows, 2) row-major) */\n",
+            f"#define FLATMPC_STEP_Z_ROWS {len(A)}\n",
+            _c_array("int", "flatmpc_step_Z_start", start),
+            _c_array("flatmpc_real", "flatmpc_step_Z_A2", pairs),
+            _c_array("flatmpc_real", "flatmpc_step_Z_b", b),
+        ]
+    )
+
+
 def _step_data_header(design: TubeDesign) -> str:
     g = design.config.model.g
     C = outer_directions()
@@ -107,12 +133,21 @@ def _step_data_header(design: TubeDesign) -> str:
             f"#define FLATMPC_STEP_TS {design.ts!r}   /* s */\n",
             f"#define FLATMPC_STEP_G {g!r}   /* m/s^2 */\n",
             f"#define FLATMPC_STEP_EPS_F {design.eps_f!r}   /* terminal level (Prop. 2) */\n",
-            f"#define FLATMPC_STEP_VT_ROWS {design.V_tilde.A.shape[0]}\n\n",
+            f"#define FLATMPC_STEP_VT_ROWS {design.V_tilde.A.shape[0]}\n",
+            f"#define FLATMPC_STEP_VIN_ROWS {design.V_in.A.shape[0]}\n",
+            f"#define FLATMPC_STEP_RECOVERY_LEVEL {design.config.tuning.recovery_level!r}   /* 0: off */\n",
+            f"#define FLATMPC_STEP_TUBE_TOL {TUBE_TOL!r}   /* flatmpc.tube.TUBE_TOL */\n\n",
             "/* K (3, 6) row-major, the tube gain of eq. 24 */\n",
             _c_array("flatmpc_real", "flatmpc_step_K", design.K),
             "/* V~ = {v : A v <= b} (eq. 21b): A (rows, 3) row-major, b (rows,) */\n",
             _c_array("flatmpc_real", "flatmpc_step_Vt_A", design.V_tilde.A),
             _c_array("flatmpc_real", "flatmpc_step_Vt_b", design.V_tilde.b),
+            "/* the recovery law: A_d (6, 6), B_d (6, 3) row-major (eq. 2); V_c^in = {A v <= b} (eq. 7) */\n",
+            _c_array("flatmpc_real", "flatmpc_step_Ad", design.A),
+            _c_array("flatmpc_real", "flatmpc_step_Bd", design.B),
+            _z_rows_by_axis(design),
+            _c_array("flatmpc_real", "flatmpc_step_Vin_A", design.V_in.A),
+            _c_array("flatmpc_real", "flatmpc_step_Vin_b", design.V_in.b),
             "/* right-hand side of V* (eq. 23c), the vstar_rhs argument of flatmpc_solve */\n",
             _c_array("flatmpc_real", "flatmpc_step_vstar_rhs", design.V_star.b),
             "/* outer bound of the errors x~ at which eqs. 22-23 are feasible (with this V* and eps_f):\n"
@@ -126,8 +161,17 @@ def _step_data_header(design: TubeDesign) -> str:
 
 
 def generate_step(design: TubeDesign, out_dir: str | Path) -> Path:
-    """Write the solver (:func:`flatmpc.codegen.generate`) and the step sources for ``design``."""
-    out = codegen.generate(build_condensed(design), out_dir)
+    """Write the solver (:func:`flatmpc.codegen.generate`) and the step sources for ``design``.
+
+    A design with a state box (``[tuning] state_box``) is refused: the step gets only the current
+    reference sample, and the box's right-hand side needs the reference over the horizon."""
+    qp = build_condensed(design)
+    if qp.m_s:
+        raise CodegenError(
+            "the onboard step does not support [tuning] state_box (its right-hand side needs the "
+            "reference over the horizon); remove it for flatmpc.onboard / make embedded"
+        )
+    out = codegen.generate(qp, out_dir)
     (out / STEP_DATA).write_text(_step_data_header(design))
     core = resources.files("flatmpc") / "csrc"
     for name in (STEP_SOURCE, STEP_HEADER):
@@ -166,6 +210,7 @@ def _command_struct(real: type[ctypes.c_double] | type[ctypes.c_float]) -> type[
         ("status", ctypes.c_int),
         ("fallback", ctypes.c_int),
         ("iterations", ctypes.c_int),
+        ("recovery", ctypes.c_int),
     ]
     return type("FlatmpcCommand", (ctypes.Structure,), {"_fields_": fields})
 
@@ -248,6 +293,7 @@ class CompiledStep:
             status=SolveStatus(cmd.status),
             iterations=int(cmd.iterations),
             fallback=bool(cmd.fallback),
+            recovery=bool(cmd.recovery),
         )
 
 
