@@ -46,6 +46,8 @@ import casadi as ca
 import numpy as np
 
 from flatmpc.codegen import (
+    API_HEADERS,
+    API_SOURCE,
     DIMS_HEADER,
     NU,
     NX,
@@ -65,7 +67,6 @@ log = logging.getLogger(__name__)
 
 GENERATED = "flatmpc_casadi.c"
 WRAPPER = "flatmpc_casadi_solver.c"
-HEADERS = ("flatmpc_solver.h", "flatmpc_real.h")
 SQP_TOL_PR, SQP_TOL_DU, SQP_MAX_ITER = 1e-10, 1e-9, 30
 DAQP_TOL = 1e-12
 DAQP_MAX_ITER = 1000  # DAQP's DEFAULT_ITER_LIMIT (daqp/constants.h): the limit without a budget
@@ -253,7 +254,7 @@ def generate(design: TubeDesign, qp: CondensedQCQP, out_dir: str | Path) -> Path
     cg.generate(f"{out}/")
     write_atomic(out / GENERATED, _limits_from_wrapper((out / GENERATED).read_text()))
     core = resources.files("flatmpc") / "csrc"
-    for name in (WRAPPER, *HEADERS):
+    for name in (WRAPPER, API_SOURCE, *API_HEADERS):
         write_atomic(out / name, (core / name).read_text())
     log.info("generated CasADi's solver for n=%d, m=%d in %s", qp.n, qp.m, out)
     return out
@@ -295,7 +296,7 @@ def build(out_dir: str | Path, native: bool = False, cc: str = "gcc") -> BuildAr
     objects = []
     try:
         daqp_arena = _daqp_on_arena(daqp, out)
-        for src in (GENERATED, WRAPPER):
+        for src in (GENERATED, WRAPPER, API_SOURCE):
             obj = out / (Path(src).stem + ".o")
             subprocess.check_call([cc, *flags, "-c", str(out / src), "-o", str(obj)])
             objects.append(str(obj))

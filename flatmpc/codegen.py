@@ -50,8 +50,10 @@ log = logging.getLogger(__name__)
 
 STATIC_LIB = "libflatmpc_solver.a"
 SHARED_LIB = "libflatmpc_solver.so"
-CORE_SOURCES = ("flatmpc_qp.c", "flatmpc_solver.c")
-CORE_HEADERS = ("flatmpc_real.h", "flatmpc_qp.h", "flatmpc_solver.h")
+API_SOURCE = "flatmpc_api.c"  # the C API glue every generated solver shares
+API_HEADERS = ("flatmpc_real.h", "flatmpc_solver.h", "flatmpc_backend.h")
+CORE_SOURCES = ("flatmpc_qp.c", "flatmpc_solver.c", API_SOURCE)
+CORE_HEADERS = (*API_HEADERS, "flatmpc_qp.h")
 CASADI_FILE = "flatmpc_casadi.c"
 DIMS_HEADER = "flatmpc_dims.h"
 STATUS_HEADER = "flatmpc_status.h"

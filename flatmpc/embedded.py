@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from flatmpc import onboard
-from flatmpc.codegen import CodegenError, _c_array
+from flatmpc.codegen import CORE_SOURCES, CodegenError, _c_array
 from flatmpc.config import default_config
 from flatmpc.controller import TubeController, without_recovery
 from flatmpc.errors import EmbeddedToolchainError, FlatmpcError
@@ -180,9 +180,8 @@ def cross_build(src: Path, out: Path, main: str, budget: int) -> Path:
     """Compile solver, step, start-up and ``main`` (harness.c or flight.c) into ``out/<main>.elf``."""
     objects = []
     include = ["-I", str(src), "-I", str(HARNESS_DIR)]
-    sources = [
-        (src / "flatmpc_qp.c", ()),
-        (src / "flatmpc_solver.c", ()),
+    sources: list[tuple[Path, tuple[str, ...]]] = [
+        *((src / name, ()) for name in CORE_SOURCES),
         (src / "flatmpc_casadi.c", CASADI_FLAGS),
         (src / "flatmpc_step.c", (f"-DFLATMPC_STEP_BUDGET={budget}",)),
         (HARNESS_DIR / "startup.c", ()),

@@ -21,15 +21,11 @@
  * Heap: DAQP's malloc/calloc/realloc/free are renamed (casadi_codegen.build, objcopy) to the
  * static arena below, emptied whenever DAQP has freed everything (after each QP): no heap.
  */
-#ifndef FLATMPC_NO_TIMER
-#define _POSIX_C_SOURCE 199309L
-#include <time.h>
-#endif
 #include <math.h>
 #include <string.h>
 
+#include "flatmpc_backend.h"
 #include "flatmpc_casadi.h"
-#include "flatmpc_solver.h"
 
 #define NZ FLATMPC_NZ
 #define NG (FLATMPC_NC + 1)
@@ -75,14 +71,6 @@ void *flatmpc_casadi_realloc(void *block, size_t size) { /* DAQP does not call i
     return flatmpc_casadi_malloc(size);
 }
 
-size_t flatmpc_workspace_bytes(void) { return sizeof(flatmpc_workspace); }
-
-size_t flatmpc_solution_bytes(void) { return sizeof(flatmpc_solution); }
-
-size_t flatmpc_real_bytes(void) { return sizeof(flatmpc_real); } /* double only */
-
-void flatmpc_set_budget(flatmpc_workspace *ws, int steps) { ws->budget = steps > 0 ? steps : 0; }
-
 /* The SQP's and DAQP's limits for this solve (see the file comment). Returns 0 if the budget
  * cannot pay for one QP, 2 if it pays for the SQP only, 1 if also for phase 1 (the SQP at its
  * generated limits and one more QP). */
@@ -98,23 +86,6 @@ static int apply_budget(const flatmpc_workspace *ws) {
     flatmpc_casadi_sqp_max_iter = k;
     if (per_qp < flatmpc_casadi_qp_iter_limit) flatmpc_casadi_qp_iter_limit = per_qp;
     return 2;
-}
-
-const char *flatmpc_solver_kind(void) { return FLATMPC_SOLVER_KIND; }
-
-const char *flatmpc_fingerprint(void) { return FLATMPC_FINGERPRINT; }
-
-int flatmpc_dim(int which) {
-    switch (which) {
-        case FLATMPC_DIM_NZ: return FLATMPC_NZ;
-        case FLATMPC_DIM_NC: return FLATMPC_NC;
-        case FLATMPC_DIM_NX: return FLATMPC_NX;
-        case FLATMPC_DIM_NU: return FLATMPC_NU;
-        case FLATMPC_DIM_HORIZON: return FLATMPC_HORIZON;
-        case FLATMPC_DIM_NV_ROWS: return FLATMPC_NV_ROWS;
-        case FLATMPC_DIM_PLAN_LEN: return FLATMPC_PLAN_LEN;
-        default: return -1;
-    }
 }
 
 void flatmpc_init(flatmpc_workspace *ws) {
@@ -163,16 +134,13 @@ static int certified_infeasible(flatmpc_workspace *ws) {
            ws->check[2] <= CHECK_TOL;
 }
 
-static int solve(flatmpc_workspace *ws, const double *x_tilde, const double *vstar_rhs, double eps_f,
-                 int warm, flatmpc_solution *sol) {
-    sol->status = FLATMPC_NUMERICAL_FAILURE;
-    if (!(eps_f > 0.0) || !isfinite(eps_f)) return sol->status;
-    for (int i = 0; i < NX; ++i)
-        if (!isfinite(x_tilde[i])) return sol->status;
-    for (int i = 0; i < FLATMPC_NV_ROWS; ++i)
-        if (!isfinite(vstar_rhs[i])) return sol->status;
+void flatmpc_solve_checked(flatmpc_workspace *ws, const double *x_tilde, const double *vstar_rhs,
+                           double eps_f, int warm, flatmpc_solution *sol) {
     const int limits = apply_budget(ws);
-    if (limits == 0) return sol->status = FLATMPC_ITERATION_LIMIT;
+    if (limits == 0) {
+        sol->status = FLATMPC_ITERATION_LIMIT;
+        return;
+    }
     memcpy(ws->p, x_tilde, sizeof(double) * NX);
     memcpy(ws->p + NX, vstar_rhs, sizeof(double) * FLATMPC_NV_ROWS);
     ws->p[FLATMPC_CASADI_NP - 1] = eps_f;
@@ -225,7 +193,7 @@ static int solve(flatmpc_workspace *ws, const double *x_tilde, const double *vst
         ws->has_warm = 0;
         if (limits == 2) sol->status = FLATMPC_ITERATION_LIMIT; /* no phase 1 beyond the budget */
         else if (certified_infeasible(ws)) sol->status = FLATMPC_INFEASIBLE;
-        return sol->status;
+        return;
     }
     memcpy(sol->z, ws->z, sizeof(sol->z));
     memcpy(sol->x0, ws->z, sizeof(sol->x0));
@@ -234,25 +202,12 @@ static int solve(flatmpc_workspace *ws, const double *x_tilde, const double *vst
     memset(ws->res, 0, sizeof(ws->res));
     ws->arg[0] = sol->z;
     ws->res[0] = sol->plan;
-    if (CALL(flatmpc_problem_plan, ws) != 0) return sol->status = FLATMPC_NUMERICAL_FAILURE;
+    if (CALL(flatmpc_problem_plan, ws) != 0) {
+        sol->status = FLATMPC_NUMERICAL_FAILURE;
+        return;
+    }
     memcpy(ws->warm_z, ws->z, sizeof(ws->warm_z));
     memcpy(ws->warm_plan, sol->plan, sizeof(ws->warm_plan));
     memcpy(ws->warm_lam, ws->lam_g, sizeof(ws->warm_lam));
     ws->has_warm = 1;
-    return sol->status;
-}
-
-int flatmpc_solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
-                  flatmpc_real eps_f, int warm, flatmpc_solution *sol) {
-    memset(sol, 0, sizeof(*sol));
-#ifndef FLATMPC_NO_TIMER
-    struct timespec t0, t1;
-    clock_gettime(CLOCK_MONOTONIC, &t0);
-#endif
-    const int status = solve(ws, x_tilde, vstar_rhs, eps_f, warm, sol);
-#ifndef FLATMPC_NO_TIMER
-    clock_gettime(CLOCK_MONOTONIC, &t1);
-    sol->c_time_us = 1e6 * (double)(t1.tv_sec - t0.tv_sec) + 1e-3 * (double)(t1.tv_nsec - t0.tv_nsec);
-#endif
-    return status;
 }

@@ -72,6 +72,22 @@ flatmpc_real flatmpc_row_dot(const flatmpc_rows *A, int i, const flatmpc_real *z
     return s;
 }
 
+flatmpc_real flatmpc_max_violation(const flatmpc_rows *A, const flatmpc_real *b, const flatmpc_real *z) {
+    flatmpc_real worst = FLATMPC_R(0.0);
+    for (int g = 0; g < FLATMPC_ROW_GROUPS; ++g) { /* group by group: short dense products */
+        const int r0 = A->start[g], rows = A->start[g + 1] - r0;
+        const flatmpc_real *val = A->val + (size_t)W * r0;
+        flatmpc_real zg[W];
+        for (int k = 0; k < W; ++k) zg[k] = z[A->col[g * W + k]];
+        for (int r = 0; r < rows; ++r) {
+            flatmpc_real s = -b[r0 + r];
+            for (int k = 0; k < W; ++k) s += val[k * rows + r] * zg[k];
+            worst = flatmpc_max(worst, s);
+        }
+    }
+    return worst;
+}
+
 /* d <- J' a_i  (n,), a_i sparse: its W entries read once, then one short product per column */
 static void project(flatmpc_qp *qp, const flatmpc_rows *A, int i) {
     const int g = A->group[i], r0 = A->start[g], rows = A->start[g + 1] - r0;
@@ -138,8 +154,21 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
     return p;
 }
 
-/* Append constraint `index` with d = J' a already computed: one Householder reflection of
- * J[:, q:n] maps d[q:n] to (alpha, 0, ..., 0), then R[:, q] = d[0:q+1] (with R[q, q] > 0). */
+/* h <- J2 d[q:n] = J2 J2' a (n,): minus the primal direction of the constraint in d */
+static void primal_direction(flatmpc_qp *qp) {
+    flatmpc_real h[NZ] = {FLATMPC_R(0.0)}; /* local: no aliasing with J, kept in registers */
+    for (int j = qp->q; j < NZ; ++j) {
+        const flatmpc_real *Jj = COL(qp->J, j);
+        const flatmpc_real c = qp->d[j];
+        for (int i = 0; i < NZ; ++i) h[i] += c * Jj[i];
+    }
+    memcpy(qp->h, h, sizeof(h));
+}
+
+/* Append constraint `index` with d = J' a and h = J2 d[q:n] already computed: one Householder
+ * reflection of J[:, q:n] maps d[q:n] to (alpha, 0, ..., 0), then R[:, q] = d[0:q+1] (with
+ * R[q, q] > 0). With v = d[q:n] - alpha e_0 the reflection needs J[:, q:n] v = h - alpha J[:, q],
+ * so the iteration's primal direction (h) saves its one (n, n - q) product. */
 static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
     flatmpc_real *d = qp->d;
     const int q = qp->q;
@@ -152,11 +181,8 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
         flatmpc_real v[NZ], w[NZ];                                 /* v = d[q:n] - alpha e_0 */
         for (int j = q; j < NZ; ++j) v[j] = d[j];
         v[q] -= alpha;
-        memset(w, 0, sizeof(w)); /* w = J[:, q:n] v */
-        for (int j = q; j < NZ; ++j) {
-            const flatmpc_real *Jj = COL(qp->J, j);
-            for (int i = 0; i < NZ; ++i) w[i] += v[j] * Jj[i];
-        }
+        const flatmpc_real *Jq = COL(qp->J, q);
+        for (int i = 0; i < NZ; ++i) w[i] = qp->h[i] - alpha * Jq[i]; /* w = J[:, q:n] v */
         for (int j = q; j < NZ; ++j) { /* J[:, q:n] <- J[:, q:n] (I - beta v v') */
             flatmpc_real *Jj = COL(qp->J, j);
             const flatmpc_real c = beta * v[j];
@@ -256,7 +282,10 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
     for (int k = 0; k < n_warm && qp->q < NZ; ++k) {
         project(qp, A, warm[k]);
         const flatmpc_real tail = flatmpc_dot(qp->d + qp->q, qp->d + qp->q, NZ - qp->q);
-        if (tail > QP_DEPENDENT_TOL * flatmpc_dot(qp->d, qp->d, NZ)) add_constraint(qp, warm[k], FLATMPC_R(0.0));
+        if (tail > QP_DEPENDENT_TOL * flatmpc_dot(qp->d, qp->d, NZ)) {
+            primal_direction(qp);
+            add_constraint(qp, warm[k], FLATMPC_R(0.0));
+        }
     }
     if (qp->q > 0) equality_point(qp, b, drop_negative);
 }
@@ -289,13 +318,9 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
             const flatmpc_real t = t_full < t_part ? t_full : t_part;
             for (int k = 0; k < q; ++k) qp->u[k] -= t * qp->r[k];
             up += t;
-            if (has_primal) {
-                /* z += t dz with dz = -J2 d2 */
-                for (int j = q; j < NZ; ++j) {
-                    const flatmpc_real *Jj = COL(qp->J, j);
-                    const flatmpc_real c = -t * qp->d[j];
-                    for (int i = 0; i < NZ; ++i) qp->z[i] += c * Jj[i];
-                }
+            if (has_primal) { /* z += t dz with dz = -J2 d2 = -h */
+                primal_direction(qp);
+                for (int i = 0; i < NZ; ++i) qp->z[i] -= t * qp->h[i];
                 slack -= t * tail;
             }
             if (t_full <= t_part) {

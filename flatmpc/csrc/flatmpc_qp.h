@@ -45,6 +45,7 @@ typedef struct {
     flatmpc_real z[FLATMPC_NZ];               /* (n,)  current primal point                       */
     flatmpc_real u[FLATMPC_NZ];               /* (q,)  multipliers of the active constraints >= 0 */
     flatmpc_real d[FLATMPC_NZ];               /* (n,)  scratch: J' a_p                            */
+    flatmpc_real h[FLATMPC_NZ];               /* (n,)  scratch: J2 J2' a_p                        */
     flatmpc_real r[FLATMPC_NZ];               /* (q,)  scratch: R^{-1} d[0:q]                     */
     int active[FLATMPC_NZ];             /* (q,)  indices of the active constraints          */
     flatmpc_real block_min_b[FLATMPC_NC / 8 + FLATMPC_ROW_GROUPS]; /* min of b per scan block */
@@ -62,6 +63,9 @@ flatmpc_real flatmpc_dot(const flatmpc_real *x, const flatmpc_real *y, int len);
 
 /* a_i' z for row i of A */
 flatmpc_real flatmpc_row_dot(const flatmpc_rows *A, int i, const flatmpc_real *z);
+
+/* max(0, max_i a_i' z - b_i): the largest violation of A z <= b (a distance: unit rows) */
+flatmpc_real flatmpc_max_violation(const flatmpc_rows *A, const flatmpc_real *b, const flatmpc_real *z);
 
 /* Make the constraints warm (n_warm,) active (skipping linearly dependent ones) on the factor
  * in qp->J and set z, u to the equality-constrained solution on them; with drop_negative,

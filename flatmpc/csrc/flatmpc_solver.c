@@ -26,11 +26,7 @@
  * many facets of Z. Whatever path is taken, verify() checks the returned point
  * against the problem data before it is reported optimal.
  */
-#ifndef FLATMPC_NO_TIMER
-#define _POSIX_C_SOURCE 199309L /* clock_gettime for the C-side timer (sol->c_time_us) */
-#include <time.h>
-#endif
-#include "flatmpc_solver.h"
+#include "flatmpc_backend.h"
 
 #include <math.h>
 #include <string.h>
@@ -103,32 +99,7 @@
 
 static const flatmpc_rows A_ROWS = {flatmpc_A_start, flatmpc_A_col, flatmpc_A_val, flatmpc_A_group};
 
-size_t flatmpc_workspace_bytes(void) { return sizeof(flatmpc_workspace); }
-
-size_t flatmpc_real_bytes(void) { return sizeof(flatmpc_real); }
-
-size_t flatmpc_solution_bytes(void) { return sizeof(flatmpc_solution); }
-
-const char *flatmpc_solver_kind(void) { return FLATMPC_SOLVER_KIND; }
-
-const char *flatmpc_fingerprint(void) { return FLATMPC_FINGERPRINT; }
-
-int flatmpc_dim(int which) {
-    switch (which) {
-        case FLATMPC_DIM_NZ: return FLATMPC_NZ;
-        case FLATMPC_DIM_NC: return FLATMPC_NC;
-        case FLATMPC_DIM_NX: return FLATMPC_NX;
-        case FLATMPC_DIM_NU: return FLATMPC_NU;
-        case FLATMPC_DIM_HORIZON: return FLATMPC_HORIZON;
-        case FLATMPC_DIM_NV_ROWS: return FLATMPC_NV_ROWS;
-        case FLATMPC_DIM_PLAN_LEN: return FLATMPC_PLAN_LEN;
-        default: return -1;
-    }
-}
-
 void flatmpc_init(flatmpc_workspace *ws) { memset(ws, 0, sizeof(*ws)); }
-
-void flatmpc_set_budget(flatmpc_workspace *ws, int steps) { ws->budget = steps > 0 ? steps : 0; }
 
 /* Active-set steps the next QP may take within the budget, or 0 if the budget cannot pay for
  * another QP solve. */
@@ -375,11 +346,7 @@ static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu,
 static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *sol) {
     const flatmpc_qp *qp = &ws->qp;
     const flatmpc_real *z = qp->z;
-    flatmpc_real primal = FLATMPC_R(0.0), complementarity = FLATMPC_R(0.0);
-    for (int i = 0; i < NC; ++i) {
-        const flatmpc_real v = flatmpc_row_dot(&A_ROWS, i, z) - ws->b[i];
-        primal = flatmpc_max(primal, v);
-    }
+    flatmpc_real primal = flatmpc_max_violation(&A_ROWS, ws->b, z), complementarity;
     ellipsoid_terms(ws, z);
     const flatmpc_real y = flatmpc_dot(ws->Lz, ws->Lz, NX);
     primal = flatmpc_max(primal, flatmpc_sqrt(y) - flatmpc_sqrt(eps_f));
@@ -440,10 +407,9 @@ static int origin_is_optimal(const flatmpc_real *x_tilde, const flatmpc_real *vs
 
 /* the exact answer at z = 0: everything zero. Its active set is empty, so the next warm start
  * is a cold one (and must not reuse ws->qp, whose factor may belong to an earlier mu). */
-static int origin_solution(flatmpc_workspace *ws, flatmpc_solution *sol) {
+static void origin_solution(flatmpc_workspace *ws, flatmpc_solution *sol) {
     ws->has_warm = 0;
     sol->status = FLATMPC_OPTIMAL; /* memset by flatmpc_solve: z, plan, objective, mu are 0 */
-    return sol->status;
 }
 
 #ifndef FLATMPC_NO_COLD_GUESS /* the cold-start guess (left out on a flash-limited target) */
@@ -552,20 +518,18 @@ static int z_guess(const flatmpc_real *b, int *active) {
 }
 #endif
 
-static int solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
-                 flatmpc_real eps_f, int warm, flatmpc_solution *sol) {
-    sol->status = FLATMPC_NUMERICAL_FAILURE;
-    if (!(eps_f > FLATMPC_R(0.0)) || !isfinite(eps_f)) return sol->status;
-    for (int i = 0; i < NX; ++i)
-        if (!isfinite(x_tilde[i])) return sol->status;
-    for (int i = 0; i < FLATMPC_NV_ROWS; ++i)
-        if (!isfinite(vstar_rhs[i])) return sol->status;
-    if (origin_is_optimal(x_tilde, vstar_rhs)) return origin_solution(ws, sol);
+void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
+                           const flatmpc_real *vstar_rhs, flatmpc_real eps_f, int warm,
+                           flatmpc_solution *sol) {
+    if (origin_is_optimal(x_tilde, vstar_rhs)) {
+        origin_solution(ws, sol);
+        return;
+    }
 
     /* b = b0 + Bp [x_tilde; vstar_rhs], exported by CasADi */
     const flatmpc_real *arg[2] = {x_tilde, vstar_rhs};
     flatmpc_real *res[1] = {ws->b};
-    if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return sol->status;
+    if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return;
     flatmpc_qp_prepare(&ws->qp, &A_ROWS, ws->b);
 
     /* Warm only after a solve with the ellipsoid inactive: when it was active, mu and the active
@@ -600,7 +564,7 @@ static int solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatm
     }
 
     ws->has_warm = sol->status == FLATMPC_OPTIMAL;
-    if (!ws->has_warm) return sol->status;
+    if (!ws->has_warm) return;
     memcpy(ws->warm_active, ws->qp.active, sizeof(int) * (size_t)ws->qp.q);
     ws->n_warm_active = ws->qp.q;
     ws->warm_mu = sol->mu;
@@ -611,20 +575,4 @@ static int solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatm
     flatmpc_real *pres[1] = {sol->plan};
     if (flatmpc_problem_plan(parg, pres, ws->casadi_iw, ws->casadi_w, 0) != 0)
         sol->status = FLATMPC_NUMERICAL_FAILURE;
-    return sol->status;
-}
-
-int flatmpc_solve(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
-                  flatmpc_real eps_f, int warm, flatmpc_solution *sol) {
-    memset(sol, 0, sizeof(*sol));
-#ifndef FLATMPC_NO_TIMER
-    struct timespec t0, t1;
-    clock_gettime(CLOCK_MONOTONIC, &t0);
-#endif
-    const int status = solve(ws, x_tilde, vstar_rhs, eps_f, warm, sol);
-#ifndef FLATMPC_NO_TIMER
-    clock_gettime(CLOCK_MONOTONIC, &t1);
-    sol->c_time_us = 1e6 * (double)(t1.tv_sec - t0.tv_sec) + 1e-3 * (double)(t1.tv_nsec - t0.tv_nsec);
-#endif
-    return status;
 }
