@@ -1,7 +1,8 @@
 /*
  * flatmpc_casadi_solver.c -- flatmpc_solver.h implemented by the functions CasADi generates
  * (flatmpc.casadi_codegen): sqpmethod over DAQP for eqs. 22-23, a phase-1 QP for infeasibility,
- * and CasADi's own check of the returned point. This file only moves arrays between them.
+ * and CasADi's own check of the returned point. This file only moves arrays between them;
+ * the rest of the API (sizes, budget, input checks, timer) is flatmpc_api.c's.
  *
  * Status: OPTIMAL when flatmpc_casadi_check finds the SQP point primal feasible (incl. the
  * ellipsoid), stationary, dual feasible and complementary (tolerances below); otherwise

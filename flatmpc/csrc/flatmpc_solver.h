@@ -12,6 +12,8 @@
  * data (primal feasibility incl. the ellipsoid, stationarity, complementarity) before it is
  * reported optimal.
  *
+ * Implemented by flatmpc_api.c (sizes, budget, input checks, timer: shared by both generated
+ * solvers) over flatmpc_solver.c (this core) or flatmpc_casadi_solver.c (CasADi's solver).
  * Dimensions come from the generated flatmpc_dims.h. No function allocates memory; the
  * workspace is a plain struct owned by the caller (static storage is fine). Re-entrant: the
  * library has no mutable global state, so threads may solve at the same time, each with its
