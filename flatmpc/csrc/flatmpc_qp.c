@@ -106,7 +106,7 @@ static void project(flatmpc_qp *qp, const flatmpc_rows *A, int i) {
     }
 }
 
-#define SCAN_BLOCK 8 /* rows per block of the scan, within a group */
+#define SCAN_BLOCK FLATMPC_SCAN_BLOCK
 
 void flatmpc_qp_prepare(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b) {
     int blk = 0;

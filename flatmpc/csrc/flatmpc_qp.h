@@ -39,6 +39,10 @@ typedef struct {
     const int *group;    /* (m,): the group of each row */
 } flatmpc_rows;
 
+/* rows per block of the pruned scan for the most violated row (block_min_b), within a group;
+ * 16 spent about 2% fewer instructions than 8 or 32 along closed-loop and infeasible states */
+#define FLATMPC_SCAN_BLOCK 16
+
 typedef struct {
     flatmpc_real J[FLATMPC_NZ * FLATMPC_NZ];  /* (n, n) column-major, J' Hmu J = I               */
     flatmpc_real R[FLATMPC_NZ * FLATMPC_NZ];  /* (n, n) column-major, leading (q, q) upper triang. */
@@ -48,7 +52,7 @@ typedef struct {
     flatmpc_real h[FLATMPC_NZ];               /* (n,)  scratch: J2 J2' a_p                        */
     flatmpc_real r[FLATMPC_NZ];               /* (q,)  scratch: R^{-1} d[0:q]                     */
     int active[FLATMPC_NZ];             /* (q,)  indices of the active constraints          */
-    flatmpc_real block_min_b[FLATMPC_NC / 8 + FLATMPC_ROW_GROUPS]; /* min of b per scan block */
+    flatmpc_real block_min_b[FLATMPC_NC / FLATMPC_SCAN_BLOCK + FLATMPC_ROW_GROUPS]; /* min b per block */
     unsigned char is_active[FLATMPC_NC];/* (m,)  membership flags of the active set         */
     int q;                              /* number of active constraints                     */
     int iterations;                     /* add/drop steps of the last solve                 */
