@@ -87,9 +87,12 @@ def test_second_flight_is_refused_when_the_first_left_the_drone_locked(
     with SimulatedRig.below_start(ctl, MockSettings()) as rig:
         first = fly_in_simulation(ctl, tmp_path / "1", FAST, rig=rig, faults=[parse_fault("radio-loss@3:3")])
         assert first.motor_stop is not None and first.motor_stop["cause"] == "watchdog"
+        second_from = rig.mock.now()
         with pytest.raises(FlightError, match="locked"):
             fly_in_simulation(controller_factory(), tmp_path / "2", FAST, rig=rig)
-        assert not any(s.thrust_applied > 0 for s in rig.mock.received()[0][-20:])
+        # the refused flight sent no thrust (the first flight's own last packets may carry some)
+        assert not any(s.thrust_applied > 0 for s in rig.mock.received()[0] if s.t >= second_from)
+        assert not rig.mock.state().motors_on
 
 
 def test_a_wrong_thrust_generation_shows_up_as_a_height_offset(
