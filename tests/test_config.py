@@ -8,8 +8,10 @@ w_max >= 0; eq. 30-31: mu_K > 0, Q > 0, R >= 0), written here, not read from the
 from __future__ import annotations
 
 import json
+import locale
 import math
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -224,3 +226,71 @@ def test_a_base_without_the_optional_keys_gets_the_documented_defaults() -> None
     for key in ("offset_free", "observer_gain", "d_max", "recovery_level"):
         del base["tuning"][key]
     assert merge({}, base) == default_config()  # the code's fallbacks are the shipped defaults
+
+
+@pytest.fixture
+def ascii_locale() -> Iterator[None]:
+    """The C locale, whose codec is ASCII: a file read without an explicit encoding breaks on 'ö'."""
+    old = locale.setlocale(locale.LC_CTYPE)
+    locale.setlocale(locale.LC_CTYPE, "C")
+    try:
+        yield
+    finally:
+        locale.setlocale(locale.LC_CTYPE, old)
+
+
+def test_a_config_file_is_utf8_whatever_the_locale(tmp_path: Path, ascii_locale: None) -> None:
+    path = tmp_path / "c.toml"
+    path.write_bytes("[model]\n# Höhe über Grund\nts = 0.1\n".encode())
+    assert load_config(path).model.ts == 0.1
+
+
+def test_a_config_file_that_is_not_utf8_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_bytes(b"[model]\n# \xff\xfe\nts = 0.1\n")
+    with pytest.raises(ConfigError, match=rf"^config {path} is not UTF-8 text: .*0xff"):
+        load_config(path)
+
+
+# --- the whole one-line message of each refusal: key, value given, the allowed range with units ----
+
+MESSAGES: list[tuple[str, str, Any, str]] = [
+    ("model", "ts", 0.0, "must be > 0 s and at most 1.0 s"),
+    ("model", "g", 0.0, "must be > 0 m/s^2 and at most 30.0 m/s^2"),
+    ("model", "T_max", 9.81, "must exceed g = 9.81 m/s^2 and be at most 100.0 m/s^2"),
+    ("model", "eps_max", 0.0, "must lie in (0, pi/2) rad"),
+    ("model", "drag", [0.1, -1.0, 0.1], "each in [0, 10] 1/s"),
+    ("model", "drag", 11.0, "each in [0, 10] 1/s"),
+    ("approximation", "s1", 3,
+     "must be an integer in [4, 200] (N^s1(0, 2 pi) includes both ends: s1 = 3 gives a flat V_c^in)"),
+    ("approximation", "s2", 2, "must be an integer in [3, 50]"),
+    ("disturbance", "w_max", [0.02] * 5 + [-1.0], "half-widths must be >= 0 and at most 1.0 (m, m/s per step)"),
+    ("tuning", "horizon", 0, "must be in [1, 100]"),
+    ("tuning", "mu_K", 0.0,
+     "must be > 0 (the poles -4 mu_K, -5 mu_K of eq. 31 must be negative) and at most 10.0 / ts = 50 1/s "
+     "(past dead-beat)"),
+    ("tuning", "mu_p", 0.0, "must be > 0 (Q must be positive definite) and at most 1e+06"),
+    ("tuning", "mu_v", 0.0, "must be > 0 (Q must be positive definite) and at most 1e+06"),
+    ("tuning", "mu_r", -1.0, "must be >= 0 (R positive semi-definite) and at most 1e+06"),
+    ("tuning", "observer_gain", 0.0, "must lie in (0, 1]"),
+    ("tuning", "d_max", [0.2, -1.0, 0.2], "half-widths must be >= 0 m/s^2 and at most T_max = 14.2245 m/s^2"),
+    ("tuning", "recovery_level", 0.5, "must be 0 (off) or >= 1"),
+    ("invariant", "precision", 0.0, "in [1e-9, 1]"),
+    ("reference", "vref_box", [1.0, -1.0, 1.0], "half-widths must be >= 0 and at most T_max = 14.2245 m/s^2"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("section", "key", "value", "allowed"), MESSAGES)
+def test_a_refusal_is_one_line_with_the_key_the_value_and_the_range(
+    section: str, key: str, value: Any, allowed: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        merge({section: {key: value}})
+    assert str(info.value) == f"{section}.{key} = {value!r} is out of range: {allowed}"
+
+
+@pytest.mark.parametrize("key", ["observer_gain", "recovery_level"])
+def test_an_optional_non_number_names_its_key(key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        merge({"tuning": {key: "0.5"}})
+    assert str(info.value) == f"tuning.{key} = '0.5': expected a finite number"
