@@ -753,12 +753,7 @@ class Flight:
             if now >= start + k * self._ts:
                 self._send(self._local_command(x, psi, x_ref, v_ref), pose, x, x_ref)
                 k = max(k, math.floor((now - start) / self._ts)) + 1  # floor may round under k
-            on_ground = (
-                x_ref[4] <= ground_z
-                and self._height(x[4]) <= cfg.touchdown_dz_m
-                and abs(x[5]) <= cfg.touchdown_vz_mps
-            )
-            down_since = (down_since or now) if on_ground else None
+            down_since = (down_since or now) if self._on_ground(float(x_ref[4]), ground_z, x) else None
             if down_since is not None and now - down_since >= cfg.touchdown_hold_s:
                 logger.info("touchdown at %.3f m, vz %.2f m/s: motors off", x[4], x[5])
                 break
@@ -766,6 +761,17 @@ class Flight:
                 logger.warning("no touchdown %.1f s after the landing: motors off", cfg.touchdown_timeout_s)
                 break
         self.link.stop_motors()
+
+    def _on_ground(self, z_ref: float, ground_z: float, x: np.ndarray) -> bool:
+        """The touchdown test of one instant: the landing reference ``z_ref`` at or under the
+        ground ``ground_z`` (m), the estimate ``x (6,)`` within ``touchdown_dz_m`` of the ground
+        and ``|vz|`` at most ``touchdown_vz_mps``."""
+        cfg = self.config
+        return (
+            z_ref <= ground_z
+            and self._height(float(x[4])) <= cfg.touchdown_dz_m
+            and abs(float(x[5])) <= cfg.touchdown_vz_mps
+        )
 
     def _blind_land(self) -> None:
         """Open loop, flown by the stream (:func:`open_loop_descent` from the last height seen);

@@ -264,7 +264,8 @@ MESSAGES: list[tuple[str, str, Any, str]] = [
     ("approximation", "s1", 3,
      "must be an integer in [4, 200] (N^s1(0, 2 pi) includes both ends: s1 = 3 gives a flat V_c^in)"),
     ("approximation", "s2", 2, "must be an integer in [3, 50]"),
-    ("disturbance", "w_max", [0.02] * 5 + [-1.0], "half-widths must be >= 0 and at most 1.0 (m, m/s per step)"),
+    ("disturbance", "w_max", [0.02] * 5 + [-1.0],
+     "half-widths must be >= 0 and at most 1.0 (m, m/s per step)"),
     ("tuning", "horizon", 0, "must be in [1, 100]"),
     ("tuning", "mu_K", 0.0,
      "must be > 0 (the poles -4 mu_K, -5 mu_K of eq. 31 must be negative) and at most 10.0 / ts = 50 1/s "

@@ -8,7 +8,9 @@ stop, the floor at z = 0) answers the commands of a fake link and streams poses 
 
 from __future__ import annotations
 
+import logging
 import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -268,11 +270,13 @@ def rig(
     cfg: FlightConfig = FAST,
     ref_z: float = 1.0,
     steps: int = 10,
+    reference: Reference | None = None,
 ) -> Rig:
     world = World(z0)
     link = FakeLink(world)
     relay = PoseRelay(PoseTracker())
-    stepped = Stepped(TubeController(design, hover_ref(config, ref_z, steps), backend="clarabel"))
+    ref = reference or hover_ref(config, ref_z, steps)
+    stepped = Stepped(TubeController(design, ref, backend="clarabel"))
     log = RecordingLog()
     flight = Flight(
         cast(CrazyflieLink, link),
@@ -325,11 +329,14 @@ def test_open_loop_descent_timing_and_thrusts(height: float) -> None:
     assert plan.at(t_total - 1e-9) == hold and plan.at(t_total) is None
 
 
+@pytest.mark.parametrize("accel", [0.5, 1.25])
 @pytest.mark.parametrize("climb", [1.5, 0.4, 0.0, -0.1, -0.25, -0.8])
-def test_the_open_loop_descent_brakes_a_climb_or_a_fall_and_arrives_at_the_floor(climb: float) -> None:
+def test_the_open_loop_descent_brakes_a_climb_or_a_fall_and_arrives_at_the_floor(
+    climb: float, accel: float
+) -> None:
     """Integrating ``z'' = T - g`` (level, no drag) under the plan from 1 m and ``climb`` m/s:
     the speed reaches the descent speed, and the floor is reached as the hold segment ends."""
-    cfg = FlightConfig(blind_descent_mps=0.25, blind_accel=0.5, blind_drag_per_s=0.0, blind_extra_s=0.75)
+    cfg = FlightConfig(blind_descent_mps=0.25, blind_accel=accel, blind_drag_per_s=0.0, blind_extra_s=0.75)
     plan = open_loop_descent(lambda c: encode(c, _tm()), 1.0, G, cfg, climb)
     z, vz, t, dt = 1.0, climb, 0.0, 1e-4
     while (sp := plan.at(t)) is not None and t < plan.segments[-1][0] - cfg.blind_extra_s:
@@ -346,18 +353,41 @@ def test_the_open_loop_descent_ignores_a_non_finite_climb() -> None:
     assert open_loop_descent(encoder, 1.0, G, cfg, math.nan) == open_loop_descent(encoder, 1.0, G, cfg)
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_open_loop_descent_clips_the_climb_to_the_speed_limit(sign: float) -> None:
+    """A climb estimate beyond the geofence's speed limit (a glitch) counts as the limit, either way."""
+    cfg = FlightConfig()
+    encoder = lambda c: encode(c, _tm())  # noqa: E731
+    limit = cfg.safety.max_speed_mps
+    at_limit = open_loop_descent(encoder, 1.0, G, cfg, sign * limit)
+    assert open_loop_descent(encoder, 1.0, G, cfg, sign * 100.0) == at_limit
+    assert open_loop_descent(encoder, 1.0, G, cfg, sign * 0.9 * limit) != at_limit
+
+
 # --- the controlled landing --------------------------------------------------------------------
 @pytest.mark.parametrize(("z0", "duration"), [(1.0, 1.875 * 1.07 / 0.5), (0.3, 2.0)])
 def test_the_landing_follows_its_segment_in_time_and_stops_after_touchdown(
-    design: TubeDesign, config: Config, z0: float, duration: float
+    design: TubeDesign, config: Config, z0: float, duration: float, caplog: pytest.LogCaptureFixture
 ) -> None:
     r = rig(design, config, z0)
+    asked = _record_frame_requests(r)
     t_call = r.world.t
-    r.flight._land()
+    with caplog.at_level(logging.INFO, logger="firmware_bridge.flight"):
+        r.flight._land()
     cfg = r.flight.config
     # the reference of every landing command is the min-jerk segment at (now - start)
     land = [row for row in r.log.rows if row.phase == "land"]
     assert len(land) >= 3
+    _assert_rows_carry_pose_and_estimate(r, land)
+    _assert_frames_asked_fresh(asked)
+    # one command per step from the landing's start: at start + k ts
+    sent = np.array([t for t, _, _ in r.link.sent])
+    np.testing.assert_allclose(sent - t_call, design.ts * np.arange(len(sent)), atol=FAST.poll_s + 1e-6)
+    # the stop is logged with the estimate that decided it
+    x_stop, _ = r.flight.relay.tracker.snapshot(r.link.stops[0])
+    assert caplog.records[-1].getMessage() == (
+        f"touchdown at {x_stop[4]:.3f} m, vz {x_stop[5]:.2f} m/s: motors off"
+    )
     for row in land:
         t = row.t + r.flight._t0 - t_call
         assert row.reference[4] == pytest.approx(min_jerk_z(z0, -cfg.land_sink_m, duration, t), abs=1e-9)
@@ -380,13 +410,50 @@ def test_the_landing_follows_its_segment_in_time_and_stops_after_touchdown(
     assert r.flight.phase is FlightPhase.LAND
 
 
+@pytest.mark.parametrize("hold", [0.0, 0.1])
+def test_the_touchdown_hold_is_timed_in_poll_slices_from_the_first_step_on_the_ground(
+    design: TubeDesign, config: Config, hold: float
+) -> None:
+    """On the ground the sequencer stops sending and polls: the stop comes ``hold`` s after the
+    step that first saw the touchdown (at once for a zero hold), not at a later step."""
+    cfg = replace(FAST, touchdown_hold_s=hold)
+    r = rig(design, config, 0.3, cfg=cfg)
+    r.flight._land()
+    last = r.link.sent[-1][0]
+    assert len(r.link.stops) == 1
+    assert hold <= r.link.stops[0] - last <= hold + cfg.poll_s + 1e-9
+
+
+def test_the_touchdown_test_at_its_bounds(design: TubeDesign, config: Config) -> None:
+    """Reference at the ground, height ``touchdown_dz_m`` and ``|vz|`` ``touchdown_vz_mps``
+    (both signs): on the ground; a hair past any one of them: not."""
+    r = rig(design, config, 1.0)
+    r.flight._ground = np.array([0.0, 0.0, 0.0])
+    cfg = r.flight.config
+    dz, vz = cfg.touchdown_dz_m, cfg.touchdown_vz_mps
+
+    def x(z: float, v: float) -> np.ndarray:
+        return np.array([X0, 0.0, Y0, 0.0, z, v])
+
+    on = r.flight._on_ground
+    assert on(0.0, 0.0, x(dz, vz)) and on(0.0, 0.0, x(dz, -vz)) and on(-0.07, 0.0, x(-0.01, 0.0))
+    assert not on(1e-9, 0.0, x(0.0, 0.0))  # the reference still above the ground
+    assert not on(0.0, 0.0, x(dz + 1e-9, 0.0))
+    assert not on(0.0, 0.0, x(0.0, vz + 1e-9)) and not on(0.0, 0.0, x(0.0, -vz - 1e-9))
+    r.flight._ground = np.array([0.0, 0.0, 0.25])  # heights from the ground seen at take-off
+    assert on(0.25, 0.25, x(0.25 + 0.5 * dz, 0.0)) and not on(0.25, 0.25, x(0.25 + 2 * dz, 0.0))
+
+
 def test_a_drone_that_does_not_come_down_is_stopped_after_the_touchdown_timeout(
-    design: TubeDesign, config: Config
+    design: TubeDesign, config: Config, caplog: pytest.LogCaptureFixture
 ) -> None:
     r = rig(design, config, 0.6)
     r.world.follow = False  # hangs at 0.6 m whatever it is told
     t_call = r.world.t
-    r.flight._land()
+    with caplog.at_level(logging.WARNING, logger="firmware_bridge.flight"):
+        r.flight._land()
+    said = [rec.getMessage() for rec in caplog.records]
+    assert said == ["no touchdown 2.0 s after the landing: motors off"]
     cfg = r.flight.config
     duration = max(cfg.land_s, 1.875 * (0.6 + cfg.land_sink_m) / cfg.max_descent_mps)
     assert len(r.link.stops) == 1
@@ -423,7 +490,7 @@ def test_a_stop_during_the_landing_ends_it_at_once(design: TubeDesign, config: C
 
 # --- mocap lost during landing or take-off: the open-loop landing from the last height seen ------
 def test_mocap_lost_during_the_landing_descends_open_loop_from_the_last_height(
-    design: TubeDesign, config: Config
+    design: TubeDesign, config: Config, caplog: pytest.LogCaptureFixture
 ) -> None:
     r = rig(design, config, 1.0)
     seen: dict[str, float] = {}
@@ -436,7 +503,14 @@ def test_mocap_lost_during_the_landing_descends_open_loop_from_the_last_height(
         r.world.visible = False
 
     r.world.at(r.world.t + 1.5, hide)
-    r.flight._land()
+    with caplog.at_level(logging.WARNING, logger="firmware_bridge.flight"):
+        r.flight._land()
+    said = re.fullmatch(
+        r"open-loop landing from (\d+\.\d\d) m, climbing at (-?\d+\.\d\d) m/s",
+        caplog.records[-1].getMessage(),
+    )
+    assert said is not None and said[1] == f"{seen['z']:.2f}"
+    assert float(said[2]) == pytest.approx(seen["vz"], abs=0.2)  # the estimate at that frame, updated since
     cfg = r.flight.config
     assert len(r.link.plans) == 1
     t_plan, plan = r.link.plans[0]
@@ -514,8 +588,39 @@ def test_mocap_lost_during_take_off_lands_open_loop(design: TubeDesign, config: 
     assert r.world.hist()[-1, 1] == 0.0  # on the floor
 
 
+def _record_frame_requests(r: Rig) -> list[tuple[float, float]]:
+    """``(after, now)`` of every ``wait_fresh`` the sequencer calls (the relay's own answer kept)."""
+    asked: list[tuple[float, float]] = []
+    wait_fresh = r.flight.relay.wait_fresh
+
+    def recording(after: float, timeout: float) -> Pose | None:
+        asked.append((after, r.world.t))
+        return wait_fresh(after, timeout)
+
+    r.flight.relay.wait_fresh = recording  # type: ignore[method-assign]
+    return asked
+
+
+def _assert_frames_asked_fresh(asked: list[tuple[float, float]], steps: int | None = None) -> None:
+    """A frame of this instant counts as fresh, one of the previous poll slice does not."""
+    assert asked and len(asked) == (steps or len(asked))
+    for after, now in asked:
+        assert now - FAST.poll_s < after < now
+
+
+def _assert_rows_carry_pose_and_estimate(r: Rig, rows: list[StepRecord]) -> None:
+    """Each commanded row logs the frame it used, the estimate it used, and the latency."""
+    assert rows
+    for row in rows:
+        assert row.pose.shape == (4,) and np.all(np.isfinite(row.pose))
+        assert row.estimate.shape == (6,) and np.all(np.isfinite(row.estimate))
+        assert abs(row.estimate[4] - row.pose[2]) < 0.05
+    assert len(r.flight._latencies) == len(r.link.sent)
+
+
 def test_the_take_off_segment_is_timed_from_its_start(design: TubeDesign, config: Config) -> None:
     r = rig(design, config, 0.0, ref_z=1.0)
+    asked = _record_frame_requests(r)
     t0 = r.world.t
     segment = _Segment(np.array([X0, Y0, 0.0]), np.array([X0, Y0, 1.0]), 1.0)
     action = r.flight._fly_segment(segment, FlightPhase.TAKEOFF)
@@ -526,6 +631,8 @@ def test_the_take_off_segment_is_timed_from_its_start(design: TubeDesign, config
         assert row.reference[4] == pytest.approx(
             min_jerk_z(0.0, 1.0, 1.0, row.t + r.flight._t0 - t0), abs=1e-9
         )
+    _assert_rows_carry_pose_and_estimate(r, rows)
+    _assert_frames_asked_fresh(asked, len(rows))
     assert r.world.t - t0 == pytest.approx(1.0, abs=FAST.frame_wait_s)
 
 
@@ -543,6 +650,7 @@ def test_tracking_stops_for_a_landing_request(design: TubeDesign, config: Config
     action = r.flight._track()
     assert action is SafetyAction.LAND
     assert r.flight.monitor.verdict.event is SafetyEvent.OPERATOR_LAND
+    assert r.flight.monitor.verdict.t == pytest.approx(t_req, abs=FAST.poll_s + 1e-6)
     assert r.flight.monitor.verdict.reason == "operator (SIGINT): landing (again to stop the motors)"
     track = [t for t, phase, _ in r.link.sent if phase is FlightPhase.TRACK]
     assert track and max(track) <= t_req + FAST.poll_s
@@ -562,10 +670,15 @@ def test_tracking_stops_the_motors_for_a_second_request(design: TubeDesign, conf
 
 def test_tracking_runs_the_whole_reference_when_nothing_happens(design: TubeDesign, config: Config) -> None:
     r = _track_rig(design, config, steps=8)
+    asked = _record_frame_requests(r)
     t0 = r.world.t
     assert r.flight._track() is SafetyAction.CONTINUE
     track = [t for t, phase, _ in r.link.sent if phase is FlightPhase.TRACK]
     assert len(track) == 9
+    rows = [row for row in r.log.rows if row.phase == "track"]
+    _assert_rows_carry_pose_and_estimate(r, rows)
+    _assert_frames_asked_fresh(asked, 9)
+    np.testing.assert_array_equal([row.reference for row in rows], r.stepped.reference.x_ref)
     assert track[-1] - t0 == pytest.approx(8 * design.ts, abs=FAST.frame_wait_s + FAST.poll_s)
     assert r.flight._errors and max(r.flight._errors) < 0.05
     assert r.flight.monitor.verdict.ok
@@ -581,6 +694,28 @@ def test_solver_failures_in_tracking_land(design: TubeDesign, config: Config) ->
     track = [t for t, phase, _ in r.link.sent if phase is FlightPhase.TRACK]
     assert len(track) == n - 1  # the n-th failure is not sent
     assert r.world.t - t0 <= (n - 1) * design.ts + FAST.frame_wait_s + FAST.poll_s
+    v = r.flight.monitor.verdict
+    assert v.t is not None and v.t == pytest.approx(t0 + (n - 1) * design.ts, abs=FAST.poll_s)
+
+
+def test_steps_over_their_budget_in_a_row_land(design: TubeDesign, config: Config) -> None:
+    """Each step takes 0.6 ts (over the 0.5 ts budget, under the 0.75 ts stall): the
+    ``max_overruns``-th lands, unsent; their time is the sequencer's clock."""
+    r = _track_rig(design, config)
+
+    def slow(c: Command) -> Command:
+        r.world.t += 0.6 * design.ts  # the sequencer's thread waits in World.sleep meanwhile
+        return c
+
+    r.stepped.fault = slow
+    t0 = r.world.t
+    assert r.flight._track() is SafetyAction.LAND
+    v = r.flight.monitor.verdict
+    n = FAST.safety.max_overruns
+    assert v.event is SafetyEvent.CONTROL_STALL
+    assert v.reason.startswith(f"{n} control steps in a row over their {0.5 * design.ts * 1e3:.0f} ms budget")
+    assert len([1 for _, phase, _ in r.link.sent if phase is FlightPhase.TRACK]) == n - 1
+    assert v.t is not None and v.t == pytest.approx(t0 + (n - 1) * design.ts + 0.6 * design.ts, abs=0.03)
 
 
 def test_a_stalled_step_lands_within_its_deadline(design: TubeDesign, config: Config) -> None:
@@ -603,6 +738,8 @@ def test_a_stalled_step_lands_within_its_deadline(design: TubeDesign, config: Co
     assert v.t is not None and v.t - t0 == pytest.approx(
         FAST.stall_after_ts * design.ts, abs=FAST.poll_s + 1e-6
     )
+    waited_ms = float(v.reason.removeprefix("control step stalled for ").removesuffix(" ms"))
+    assert waited_ms == pytest.approx(FAST.stall_after_ts * design.ts * 1e3, abs=FAST.poll_s * 1e3 + 1)
 
 
 def test_low_battery_in_flight_lands(design: TubeDesign, config: Config) -> None:
@@ -622,19 +759,25 @@ def test_stale_telemetry_in_flight_stops(design: TubeDesign, config: Config) -> 
     r.world.at(t_mute, lambda: setattr(r.link, "telemetry_t", t_mute))
     assert r.flight._track() is SafetyAction.STOP
     v = r.flight.monitor.verdict
-    assert v.event is SafetyEvent.RADIO_ERROR and "no telemetry" in v.reason
     stale = FAST.telemetry_stale_s
     assert len(r.link.stops) == 1
     assert t_mute + stale < r.link.stops[0] <= t_mute + stale + 2 * FAST.poll_s + FAST.frame_wait_s
+    assert v.event is SafetyEvent.RADIO_ERROR and v.t == r.link.stops[0]
+    assert v.reason == f"radio error: no telemetry from the drone for {r.link.stops[0] - t_mute:.1f} s"
 
 
-def test_a_link_error_stops_at_once(design: TubeDesign, config: Config) -> None:
+def test_a_link_error_stops_at_once(
+    design: TubeDesign, config: Config, caplog: pytest.LogCaptureFixture
+) -> None:
     r = _track_rig(design, config)
     t_err = r.world.t + 0.5
     r.world.at(t_err, lambda: setattr(r.link, "error", "link lost"))
-    assert r.flight._track() is SafetyAction.STOP
+    with caplog.at_level(logging.ERROR, logger="firmware_bridge.flight"):
+        assert r.flight._track() is SafetyAction.STOP
     assert r.link.stops == [pytest.approx(t_err, abs=FAST.poll_s + 1e-6)]
-    assert r.flight.monitor.verdict.reason == "radio error: link lost"
+    v = r.flight.monitor.verdict
+    assert v.reason == "radio error: link lost" and v.t == r.link.stops[0]
+    assert [rec.getMessage() for rec in caplog.records] == ["STOP: radio error: link lost"]
 
 
 def test_the_streams_watchdog_is_a_control_stall(design: TubeDesign, config: Config) -> None:
@@ -681,7 +824,7 @@ def test_wait_until_returns_when_the_step_is_done(design: TubeDesign, config: Co
     done: Future[Command] = Future()
     t0 = r.world.t
     r.world.at(t0 + 0.03, lambda: done.set_result(Command(T=G, phi=0.0, theta=0.0)))
-    r.flight._wait_until(t0 + 1.0, done)
+    assert r.flight._wait_until(t0 + 1.0, done) is SafetyAction.CONTINUE
     assert r.world.t == pytest.approx(t0 + 0.03, abs=FAST.poll_s)
 
 
@@ -871,3 +1014,87 @@ def test_no_reset_before_enough_poses_reached_the_drone() -> None:
     check = _estimator(link, _pose((0.0, 0.0, 0.0), 0.0), forwarded=9)  # waits its 1 s
     assert not check.ok and check.detail == "only 9 poses reached the drone before its reset"
     assert link.resets == []
+
+
+# --- no estimate, a hidden body, the tube check of the tracking steps --------------------------
+def _blind_rig(design: TubeDesign, config: Config) -> Rig:
+    """A rig whose tracker has never seen the body: no estimate at all."""
+    r = rig(design, config, 1.0)
+    relay = PoseRelay(PoseTracker())
+    relay.link, relay.on_accepted = r.flight.relay.link, r.flight.relay.on_accepted
+    r.flight.relay = r.world.relay = relay
+    r.world.visible = False
+    r.flight.monitor = type(r.flight.monitor)(FAST.safety, t_start=r.world.t)
+    return r
+
+
+@pytest.mark.parametrize("phase", ["segment", "track"])
+def test_without_an_estimate_nothing_is_sent_until_the_mocap_timeout(
+    design: TubeDesign, config: Config, phase: str
+) -> None:
+    r = _blind_rig(design, config)
+    t0 = r.world.t
+    if phase == "segment":
+        hold = _Segment(np.array([X0, Y0, 1.0]), np.array([X0, Y0, 1.0]), 1.0)
+        action = r.flight._fly_segment(hold, FlightPhase.TAKEOFF)
+    else:
+        r.flight._worker = None
+        action = r.flight._track()
+    assert action is SafetyAction.LAND and r.flight.monitor.verdict.event is SafetyEvent.MOCAP_LOST
+    assert r.link.sent == []
+    assert r.world.t - t0 == pytest.approx(FAST.safety.mocap_timeout_s, abs=2 * FAST.poll_s + 1e-6)
+
+
+def test_a_step_with_the_body_hidden_adds_no_tracking_error(design: TubeDesign, config: Config) -> None:
+    """The error is mocap vs reference: a step whose frame did not see the body has none."""
+    r = _track_rig(design, config, steps=8)
+    t0 = r.world.t
+    r.world.at(t0 + 0.55, lambda: setattr(r.world, "visible", False))
+    r.world.at(t0 + 0.65, lambda: setattr(r.world, "visible", True))  # under the mocap timeout
+    assert r.flight._track() is SafetyAction.CONTINUE
+    sent = [t for t, phase, _ in r.link.sent if phase is FlightPhase.TRACK]
+    assert len(sent) == 9 and len(r.flight._errors) == 8
+    assert all(math.isfinite(e) for e in r.flight._errors)
+
+
+def test_the_tube_check_of_tracking_is_eq_21_on_the_logged_steps(design: TubeDesign, config: Config) -> None:
+    """On a moving reference, ``w_k = x~_{k+1} - A x~_k - B v~_k`` recomputed from the log rows
+    (estimate, reference, command) gives the flight's ``w_max_ratio``; the steps are the pairs."""
+    from flatmpc.flatness import discrete_model
+
+    steps, ts = 8, design.ts
+    A, B = discrete_model(ts)
+    x = np.zeros((steps + 1, 6))
+    x[0] = [X0, 0.05, Y0, -0.05, 1.0, 0.0]
+    for i in range(steps):
+        x[i + 1] = A @ x[i]
+    line = Reference("line", ts, ts * np.arange(steps + 1), x, np.zeros((steps, 3)))
+    r = rig(design, config, 1.0, reference=line)
+    r.flight._worker = None
+    assert r.flight._track() is SafetyAction.CONTINUE
+    rows = [row for row in r.log.rows if row.phase == "track"]
+    assert len(rows) == steps + 1
+    err = np.array([row.estimate - row.reference for row in rows])
+    v = np.array([row.command.v for row in rows])
+    w = err[1:] - err[:-1] @ A.T - v[:-1] @ B.T
+    ratio = np.abs(w) / np.asarray(config.disturbance.w_max)
+    tube_steps, violations, w_max_ratio, outside = r.flight.tube_summary()
+    assert tube_steps == steps and 0 <= violations <= steps
+    assert w_max_ratio == pytest.approx(ratio.max(), rel=1e-9)
+    assert outside == pytest.approx(np.mean(np.any(ratio > 1.0 + 1e-9, axis=1)))
+
+
+def test_mocap_is_gone_only_after_the_timeout(design: TubeDesign, config: Config) -> None:
+    """Hidden for exactly ``mocap_timeout_s``: not yet gone (the bound is strict); just after: gone."""
+    r = rig(design, config, 1.0)
+    r.world.visible = False
+    r.world.sleep(0.01)
+    last = r.flight.relay.last_visible
+    assert last is not None
+    t_last = last.receive_time_s
+    outage = r.flight.relay.tracker.snapshot(t_last + 0.1)[1].outage_s
+    assert outage > 0
+    r.flight.config = replace(FAST, safety=replace(FAST.safety, mocap_timeout_s=outage))
+    assert not r.flight._mocap_gone(t_last + 0.05)  # hidden, but briefly
+    assert not r.flight._mocap_gone(t_last + 0.1)  # at the timeout
+    assert r.flight._mocap_gone(t_last + 0.1 + 1e-6)

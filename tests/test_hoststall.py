@@ -1,4 +1,4 @@
-"""The stall watchdog behind the reruns of real-time tests: it must see a stall, and not a test that merely fails."""
+"""The stall watchdog behind the reruns of real-time tests: it must see a stall, not a merely failing test."""
 
 from __future__ import annotations
 

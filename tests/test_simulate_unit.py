@@ -9,6 +9,7 @@ own plans, footnote 1's RMS on a hand-computed case, and the pooled Monte Carlo 
 from __future__ import annotations
 
 import itertools
+import signal
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +26,9 @@ from flatmpc.simulate import (
     ConstantYaw,
     Episode,
     SinusoidalYaw,
+    _init_pool_worker,
+    _partial,
+    _worker,
     draw_disturbance,
     monte_carlo,
     run_episode,
@@ -364,3 +368,25 @@ def test_monte_carlo_shows_progress_when_asked_or_on_a_terminal(
     for progress, shown in ((True, True), (False, False), (None, False)):  # None: stderr is no tty here
         monte_carlo(design, ref, 1, processes=1, backend="clarabel", progress=progress)
         assert ("line: episodes" in capsys.readouterr().err) == shown
+
+
+def test_an_interrupted_monte_carlo_summarizes_what_finished() -> None:
+    """The KeyboardInterrupt's one line: the finished episodes of the runs asked for, in cm."""
+    a = _metrics(0.01, 2, True, 1, 3, [1.0])
+    b = _metrics(0.03, 1, False, 2, 5, [2.0])
+    assert _partial([], 5) == "0 of 5 episodes finished"
+    assert _partial([a, b], 5) == (
+        "2 of 5 episodes finished: RMS error 2.00 cm (worst 3.00 cm), tube violations 3, "
+        "solver failures 6, floor crashes 1"
+    )
+    assert "tube violations n/a," in _partial([_metrics(0.01, None, False, 0, 3, [1.0])], 2)
+
+
+def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        _init_pool_worker("pd", design, line_reference(3), "clarabel", None)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert _worker["controller"].design is design and not _worker["controller"].has_tube
