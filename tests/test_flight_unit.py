@@ -461,6 +461,30 @@ def test_a_drone_that_does_not_come_down_is_stopped_after_the_touchdown_timeout(
     assert r.link.stops[0] <= t_call + duration + cfg.touchdown_timeout_s + design.ts + cfg.poll_s
 
 
+def test_the_touchdown_timeout_is_strict_and_checked_at_the_steps(design: TubeDesign, config: Config) -> None:
+    """From 0.3 m the segment lasts ``land_s`` = 2 s; with the 2 s timeout its end, 4 s = 20 ts after
+    the start, is itself a step instant: not yet past it, so the stop comes at the next step."""
+    r = rig(design, config, 0.3)
+    r.world.follow = False  # hangs at 0.3 m
+    t_call = r.world.t
+    r.flight._land()
+    cfg = r.flight.config
+    assert cfg.land_s + cfg.touchdown_timeout_s == 20 * design.ts
+    assert r.link.stops == [pytest.approx(t_call + 21 * design.ts, abs=1e-5)]
+
+
+def test_with_mocap_already_gone_the_landing_is_open_loop_at_once(design: TubeDesign, config: Config) -> None:
+    r = rig(design, config, 1.0)
+    r.world.visible = False
+    for _ in range(30):  # 0.3 s: past the 0.2 s mocap timeout
+        r.world.sleep(0.01)
+    asked = _record_frame_requests(r)
+    t_call = r.world.t
+    r.flight._land()
+    assert asked == [] and r.link.sent == []  # no frame awaited, no command
+    assert r.link.plans and r.link.plans[0][0] == t_call and r.flight.phase is FlightPhase.BLIND_LAND
+
+
 def test_a_drone_on_the_ground_with_the_reference_still_up_is_not_stopped(
     design: TubeDesign, config: Config
 ) -> None:
