@@ -205,3 +205,31 @@ def test_compensated_residual_stays_in_the_documented_box(scale: float, inside_W
         if inside_W:
             assert np.all(ep.in_tube)
     assert (max(ratios) <= 1.0) == inside_W
+
+
+def test_error_bound_by_hand_with_a_slew() -> None:
+    """``E_i = sum_j |B+_ij| w'_j + slew_i / gamma``: signs of ``B+`` do not cancel, the slew is
+    divided by the gain."""
+    B_plus = np.array([[1.0, -2.0, 0, 0, 0, 0], [0, 0, 3.0, 0, 0, 0], [0, 0, 0, 0, -1.0, 0.5]])
+    fast = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    E = error_bound(B_plus, fast, slew=[0.01, 0.02, 0.04], gain=0.25)
+    np.testing.assert_allclose(E, [0.5 + 0.04, 0.9 + 0.08, 0.8 + 0.16], atol=1e-15)
+    np.testing.assert_allclose(error_bound(B_plus, fast, slew=0.03), [0.53, 0.93, 0.83], atol=1e-15)
+    np.testing.assert_allclose(error_bound(B_plus, fast), [0.5, 0.9, 0.8], atol=1e-15)  # no slew, gain 1
+
+
+@pytest.mark.parametrize("gain", [0.2, 0.5])
+def test_a_ramping_disturbance_is_tracked_within_its_slew_bound(gain: float) -> None:
+    """``d_k = k s`` enters like an input and there is no fast part: the estimate's error tends
+    to ``s / gamma`` (the fixed point of ``e+ = (1 - gamma) e + s``), the bound with zero ``w'``."""
+    design = synthesize(merge({"tuning": {"offset_free": True, "observer_gain": gain, "d_max": 0.5}}))
+    observer = DisturbanceObserver(design)
+    s = np.array([0.002, -0.001, 0.003])  # m/s^2 per step
+    x, v = np.zeros(6), np.zeros(3)
+    for k in range(100):  # d reaches 0.3 m/s^2, inside d_max
+        d_hat = -observer.update(x)
+        observer.applied(x, v)
+        x = design.A @ x + design.B @ (v + k * s)
+        last_error = k * s - d_hat
+    bound = error_bound(observer.B_plus, np.zeros(6), slew=np.abs(s), gain=gain)
+    np.testing.assert_allclose(np.abs(last_error), bound, rtol=1e-6)
