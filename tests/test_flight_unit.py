@@ -382,6 +382,7 @@ def test_the_landing_follows_its_segment_in_time_and_stops_after_touchdown(
     _assert_frames_asked_fresh(asked)
     # one command per step from the landing's start: at start + k ts
     sent = np.array([t for t, _, _ in r.link.sent])
+    assert sent[0] == t_call
     np.testing.assert_allclose(sent - t_call, design.ts * np.arange(len(sent)), atol=FAST.poll_s + 1e-6)
     # the stop is logged with the estimate that decided it
     x_stop, _ = r.flight.relay.tracker.snapshot(r.link.stops[0])
@@ -421,7 +422,10 @@ def test_the_touchdown_hold_is_timed_in_poll_slices_from_the_first_step_on_the_g
     r.flight._land()
     last = r.link.sent[-1][0]
     assert len(r.link.stops) == 1
-    assert hold <= r.link.stops[0] - last <= hold + cfg.poll_s + 1e-9
+    if hold == 0.0:  # at once, at the step itself
+        assert r.link.stops[0] == last
+    else:
+        assert hold <= r.link.stops[0] - last <= hold + cfg.poll_s + 1e-9
 
 
 def test_the_touchdown_test_at_its_bounds(design: TubeDesign, config: Config) -> None:
@@ -459,6 +463,26 @@ def test_a_drone_that_does_not_come_down_is_stopped_after_the_touchdown_timeout(
     assert len(r.link.stops) == 1
     assert t_call + duration + cfg.touchdown_timeout_s < r.link.stops[0]
     assert r.link.stops[0] <= t_call + duration + cfg.touchdown_timeout_s + design.ts + cfg.poll_s
+
+
+def test_a_late_landing_step_resumes_the_grid_without_a_burst(design: TubeDesign, config: Config) -> None:
+    """The sequencer loses 0.5 s (2.5 steps) just after a step: one late command, then the
+    commands are back at ``start + k ts``, none twice."""
+    cfg = replace(FAST, safety=replace(FAST.safety, mocap_timeout_s=1.0))
+    r = rig(design, config, 1.0, cfg=cfg)
+    t_call = r.world.t
+
+    def lose() -> None:
+        r.world.t += 0.5
+
+    r.world.at(t_call + 0.61, lose)
+    r.flight._land()
+    k = (np.array([t for t, _, _ in r.link.sent]) - t_call) / design.ts
+    late = (k > 3.5) & (k < 5.9)
+    assert np.count_nonzero(late) == 1  # the late one at ~5.55 ts
+    on_grid = k[~late]
+    np.testing.assert_allclose(on_grid, np.round(on_grid), atol=FAST.poll_s / design.ts + 1e-5)
+    assert list(np.round(on_grid)) == [0, 1, 2, 3, *range(6, 6 + len(on_grid) - 4)]
 
 
 def test_the_touchdown_timeout_is_strict_and_checked_at_the_steps(design: TubeDesign, config: Config) -> None:
@@ -1084,24 +1108,28 @@ def test_a_step_with_the_body_hidden_adds_no_tracking_error(design: TubeDesign, 
 def test_the_tube_check_of_tracking_is_eq_21_on_the_logged_steps(design: TubeDesign, config: Config) -> None:
     """On a moving reference, ``w_k = x~_{k+1} - A x~_k - B v~_k`` recomputed from the log rows
     (estimate, reference, command) gives the flight's ``w_max_ratio``; the steps are the pairs."""
+    from flatmpc.config import merge
     from flatmpc.flatness import discrete_model
+    from flatmpc.synthesis import synthesize
 
     steps, ts = 8, design.ts
     A, B = discrete_model(ts)
     x = np.zeros((steps + 1, 6))
     x[0] = [X0, 0.05, Y0, -0.05, 1.0, 0.0]
+    v_ref = np.tile([0.05, -0.04, 0.03], (steps, 1))  # accelerating: x~ and x + x_ref differ in w
     for i in range(steps):
-        x[i + 1] = A @ x[i]
-    line = Reference("line", ts, ts * np.arange(steps + 1), x, np.zeros((steps, 3)))
-    r = rig(design, config, 1.0, reference=line)
+        x[i + 1] = A @ x[i] + B @ v_ref[i]
+    line = Reference("accelerating", ts, ts * np.arange(steps + 1), x, v_ref)
+    boxed = synthesize(merge({"reference": {"vref_box": 0.1}}))  # V_c^ref holds v_ref
+    r = rig(boxed, config, 1.0, reference=line)
     r.flight._worker = None
     assert r.flight._track() is SafetyAction.CONTINUE
     rows = [row for row in r.log.rows if row.phase == "track"]
     assert len(rows) == steps + 1
     err = np.array([row.estimate - row.reference for row in rows])
-    v = np.array([row.command.v for row in rows])
-    w = err[1:] - err[:-1] @ A.T - v[:-1] @ B.T
-    ratio = np.abs(w) / np.asarray(config.disturbance.w_max)
+    v = np.array([row.command.v for row in rows[:-1]]) - v_ref
+    w = err[1:] - err[:-1] @ A.T - v @ B.T
+    ratio = np.abs(w) / np.asarray(boxed.config.disturbance.w_max)
     tube_steps, violations, w_max_ratio, outside = r.flight.tube_summary()
     assert tube_steps == steps and 0 <= violations <= steps
     assert w_max_ratio == pytest.approx(ratio.max(), rel=1e-9)
