@@ -931,26 +931,128 @@ def test_thrust_checks_state_the_limit_and_the_hover(config: Config) -> None:
     assert [c.ok for c in heavy] == [False, False]
 
 
+SUPERVISOR = "supervisor can fly"
+LOCKED = "power-cycle the drone (a flight ended without notify-setpoint-stop, or it crashed)"
+
+
 @pytest.mark.parametrize(
-    ("info", "ok", "words"),
+    ("info", "ok", "detail"),
     [
-        (0b1000, True, "0x0008"),
-        (0b1001000, False, "locked"),
-        (0b0000, False, "cannot fly"),
-        (None, False, "no"),
+        (0b1000, True, "supervisor.info 0x0008"),  # bit 3: can fly
+        (0b1001000, False, f"locked (supervisor.info 0x0048): {LOCKED}"),  # bit 6: locked
+        (0b1000000, False, f"locked (supervisor.info 0x0040): {LOCKED}"),
+        (0b0000, False, "the supervisor says it cannot fly (info 0x0000)"),
+        (None, False, "no supervisor.info sample from the drone"),
     ],
 )
-def test_supervisor_check(info: int | None, ok: bool, words: str) -> None:
+def test_supervisor_check(info: int | None, ok: bool, detail: str) -> None:
     link = FakeLink(World(0.0))
     link.logs_supervisor = True
     link.estimate = DroneEstimate(0.0, None, None, info)
-    check = supervisor_check(cast(CrazyflieLink, link), 0.05)
-    assert check.ok is ok and words in check.detail
+    assert supervisor_check(cast(CrazyflieLink, link), 0.05) == Check(SUPERVISOR, ok, detail)
 
 
 def test_supervisor_check_skipped_when_not_logged() -> None:
     link = FakeLink(World(0.0))
-    assert supervisor_check(cast(CrazyflieLink, link), 0.05).ok
+    assert supervisor_check(cast(CrazyflieLink, link), 0.05) == Check(
+        SUPERVISOR, True, "supervisor.info not logged by this firmware: not checked"
+    )
+
+
+class FakeTime:
+    """``time`` as :mod:`firmware_bridge.preflight` uses it: a clock that ``sleep`` advances by
+    0.125 s (exact in binary, so a deadline is reached exactly)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.now += 0.125
+
+
+class ArrivingLink:
+    """A link whose supervisor sample and estimate appear once the fake clock reaches ``at``."""
+
+    def __init__(self, clock: FakeTime, at: float) -> None:
+        self.clock, self.at = clock, at
+        self.config = RadioConfig()
+        self.logs_supervisor = self.logs_estimate = True
+
+    @property
+    def estimate(self) -> DroneEstimate | None:
+        if self.clock.now < self.at:
+            return None
+        return DroneEstimate(self.clock.now, np.zeros(3), 0.0, 0b1000)
+
+    def reset_estimator(self, yaw: float) -> None:
+        pass
+
+
+@pytest.fixture
+def fake_time(monkeypatch: pytest.MonkeyPatch) -> FakeTime:
+    from firmware_bridge import preflight
+
+    clock = FakeTime()
+    monkeypatch.setattr(preflight, "time", clock)
+    return clock
+
+
+@pytest.mark.parametrize(("at", "ok"), [(0.125, True), (0.375, True), (0.5, False)])
+def test_a_supervisor_sample_counts_until_its_timeout_but_not_at_it(
+    fake_time: FakeTime, at: float, ok: bool
+) -> None:
+    check = supervisor_check(cast(CrazyflieLink, ArrivingLink(fake_time, at)), 0.5)
+    assert check.ok is ok
+    assert fake_time.now == (at if ok else 0.5)  # polled in 10 ms sleeps (here 0.125 s), then given up
+
+
+@pytest.mark.parametrize(("at", "ok"), [(0.125, True), (0.375, True), (0.5, False)])
+def test_an_estimate_counts_until_its_timeout_but_not_at_it(fake_time: FakeTime, at: float, ok: bool) -> None:
+    seen = _pose((0.0, 0.0, 0.0), 0.0)
+    link = ArrivingLink(fake_time, at)
+    check = estimator_check(cast(CrazyflieLink, link), seen, lambda: seen, lambda: 10, 10, 0.5, 0.05, 0.1)
+    assert check.ok is ok
+    if not ok:
+        assert check.detail == "not within 0.5 s of the reset: no estimate from the drone"
+
+
+def test_an_estimate_stamped_at_the_reset_instant_is_not_after_it(fake_time: FakeTime) -> None:
+    """The link's estimate carries the current time: at the reset instant (0) it may predate the
+    reset, so agreement is only taken from the next sample (after one 0.125 s sleep)."""
+    seen = _pose((0.0, 0.0, 0.0), 0.0)
+    link = ArrivingLink(fake_time, 0.0)
+    check = estimator_check(cast(CrazyflieLink, link), seen, lambda: seen, lambda: 10, 10, 0.5, 0.05, 0.1)
+    assert check.ok and fake_time.now == 0.125
+
+
+def test_the_poses_wait_ends_at_one_second_exactly(fake_time: FakeTime) -> None:
+    """Poses forwarded one per 0.125 s: 8 by the 1 s deadline (not 9 at it), then refused."""
+    seen = _pose((0.0, 0.0, 0.0), 0.0)
+    link = ArrivingLink(fake_time, 0.0)
+
+    def forwarded() -> int:
+        return int(fake_time.now / 0.125)
+
+    check = estimator_check(cast(CrazyflieLink, link), seen, lambda: seen, forwarded, 9, 0.5, 0.05, 0.1)
+    assert check == Check(
+        "onboard estimator agrees with mocap", False, "only 8 poses reached the drone before its reset"
+    )
+    assert fake_time.now == 1.0
+    check = estimator_check(cast(CrazyflieLink, link), seen, lambda: seen, lambda: 10, 10, 0.5, 0.05, 0.1)
+    assert check.ok and fake_time.now == 1.125  # enough poses (10 of 10): no wait, one for a sample
+
+
+def test_the_hover_check_uses_the_designs_gravity() -> None:
+    """0.045 kg cannot hover at 9.81 m/s^2 on the default map, but can at 3 m/s^2."""
+    from flatmpc.config import ModelConfig
+
+    heavy = ThrustMap(mass_kg=0.045)
+    low_g = ModelConfig(ts=0.2, g=3.0, T_max=4.0, eps_max=0.17)
+    assert [c.ok for c in thrust_checks(heavy, low_g)] == [True, True]
+    assert thrust_checks(heavy, replace(low_g, g=9.81, T_max=14.0))[1].ok is False
 
 
 def test_thrust_check_details(config: Config) -> None:
@@ -1009,10 +1111,17 @@ def test_the_estimator_must_agree_within_its_tolerances(dx: float, dyaw: float, 
     link = EstimatorLink((dx, 0.5, 0.0), 0.5 + dyaw)
     check = _estimator(link, seen)
     assert check.ok is ok and link.resets == [pytest.approx(0.5)]
+    off = f"position off by {100 * dx:.1f} cm, yaw by {math.degrees(dyaw):.1f} deg"
+    assert check.name == "onboard estimator agrees with mocap"
     if ok:
-        assert check.detail.startswith("reset with initial yaw 29 deg; position off by")
+        assert check.detail == f"reset with initial yaw 29 deg; {off}"
     else:
-        assert check.detail.startswith("not within 0.05 s of the reset: position off by")
+        assert check.detail == f"not within 0.05 s of the reset: {off}"
+
+
+def test_the_estimator_offset_is_stated_in_centimetres() -> None:
+    check = _estimator(EstimatorLink((0.3, 0.5, 0.0), 0.5), _pose((0.0, 0.5, 0.0), 0.5))
+    assert check.detail == "not within 0.05 s of the reset: position off by 30.0 cm, yaw by 0.0 deg"
 
 
 def test_the_estimator_yaw_is_compared_across_the_wrap() -> None:
@@ -1033,17 +1142,16 @@ def test_the_estimator_check_without_reset_pose_or_log() -> None:
         "onboard estimator agrees with mocap", True, "no reset requested: not checked"
     )
     link.config = RadioConfig()
-    assert _estimator(link, None).detail == "no mocap pose to start it from" and link.resets == []
+    name = "onboard estimator agrees with mocap"
+    assert _estimator(link, None) == Check(name, False, "no mocap pose to start it from")
+    assert link.resets == []
     link.logs_estimate = False
     check = _estimator(link, _pose((0.0, 0.0, 0.0), math.radians(30.0)))
-    assert (
-        check.ok
-        and check.detail
-        == "reset with initial yaw 30 deg; stateEstimate not logged by this firmware: not compared"
+    assert check == Check(
+        name, True, "reset with initial yaw 30 deg; stateEstimate not logged by this firmware: not compared"
     )
     link.fail = "no echo"
-    check = _estimator(link, _pose((0.0, 0.0, 0.0), 0.0))
-    assert not check.ok and check.detail == "Kalman reset failed: no echo"
+    assert _estimator(link, _pose((0.0, 0.0, 0.0), 0.0)) == Check(name, False, "Kalman reset failed: no echo")
 
 
 def test_the_reset_waits_for_the_poses_to_flow() -> None:
