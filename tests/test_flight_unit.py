@@ -965,11 +965,13 @@ class FakeTime:
 
     def __init__(self) -> None:
         self.now = 0.0
+        self.asked: set[float] = set()
 
     def monotonic(self) -> float:
         return self.now
 
     def sleep(self, dt: float) -> None:
+        self.asked.add(dt)
         self.now += 0.125
 
 
@@ -1005,7 +1007,7 @@ def test_a_supervisor_sample_counts_until_its_timeout_but_not_at_it(
     fake_time: FakeTime, at: float, ok: bool
 ) -> None:
     check = supervisor_check(cast(CrazyflieLink, ArrivingLink(fake_time, at)), 0.5)
-    assert check.ok is ok
+    assert check.ok is ok and fake_time.asked == {0.01}  # polls every 10 ms
     assert fake_time.now == (at if ok else 0.5)  # polled in 10 ms sleeps (here 0.125 s), then given up
 
 
@@ -1014,7 +1016,7 @@ def test_an_estimate_counts_until_its_timeout_but_not_at_it(fake_time: FakeTime,
     seen = _pose((0.0, 0.0, 0.0), 0.0)
     link = ArrivingLink(fake_time, at)
     check = estimator_check(cast(CrazyflieLink, link), seen, lambda: seen, lambda: 10, 10, 0.5, 0.05, 0.1)
-    assert check.ok is ok
+    assert check.ok is ok and fake_time.asked == {0.01}  # polls every 10 ms
     if not ok:
         assert check.detail == "not within 0.5 s of the reset: no estimate from the drone"
 
