@@ -9,6 +9,7 @@ hand from cflib 0.1.34 ``crazyflie/commander.py`` (``send_setpoint`` line 96: ``
 
 from __future__ import annotations
 
+import logging
 import struct
 import threading
 import time
@@ -180,3 +181,88 @@ def test_stop_motors_sends_the_stop_once(streaming: Any) -> None:
     n = len(cf.packets)
     time.sleep(0.05)
     assert len(cf.packets) == n  # the stream is over
+
+
+# --- the stream's bookkeeping, its thread, its logs ------------------------------------------------
+def test_each_send_schedules_the_next_one_period_later_and_notes_a_thrust(streaming: Any) -> None:
+    link, _ = streaming
+    link._send(Setpoint(0.0, 0.0, 0.0, 0))
+    assert link._next_due - link._send_times[-1] == pytest.approx(PERIOD, abs=1e-12)
+    assert link._flew is False  # a zero thrust is not flying
+    link._send(Setpoint(0.0, 0.0, 0.0, 1))
+    assert link._flew is True
+    link._send(Setpoint(0.0, 0.0, 0.0, 0))
+    assert link._flew is True  # once flown, flown
+
+
+def test_the_stream_runs_on_a_named_daemon_thread(streaming: Any) -> None:
+    link, _ = streaming
+    assert link._thread.name == "setpoint-stream" and link._thread.daemon is True
+
+
+def test_the_latency_of_a_command_is_its_own_send(streaming: Any) -> None:
+    link, _ = streaming
+    for _ in range(3):
+        link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+        time.sleep(0.03)  # the stream sends in between
+    assert len(link._latencies) == 3 and all(0.0 <= lat < 0.02 for lat in link._latencies)
+
+
+def test_the_watchdog_counts_from_its_arming_and_logs_the_wait(
+    streaming: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    link, _ = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    time.sleep(0.05)
+    with caplog.at_level(logging.ERROR, logger="firmware_bridge.radio"):
+        link.set_watchdog(0.1, lambda: _plan((0.05, 9000)))  # no command after arming
+        armed = link._fresh_at
+        _wait(link.plan_done)
+    assert link.plan_reason == "watchdog" and link.plan_started_at > armed + 0.1
+    said = [r.getMessage() for r in caplog.records if "fresh" in r.getMessage()]
+    assert said == [f"no fresh command for {(link.plan_started_at - armed) * 1e3:.0f} ms: open-loop descent"]
+
+
+def test_the_watchdog_watches_the_smallest_thrust_too(streaming: Any) -> None:
+    """A field of 1 (sent as is; the firmware outputs 0 under ``motor_off_below``) is a held thrust."""
+    link, _ = streaming
+    link.set_watchdog(0.05, lambda: _plan((0.05, 9000)))
+    assert link.set_command(Command(T=0.001, phi=0.0, theta=0.0)) == Setpoint(0.0, 0.0, 0.0, 1)
+    _wait(link.plan_done)
+    assert link.plan_reason == "watchdog"
+
+
+def test_a_failed_send_is_logged_and_stops_streaming(
+    streaming: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    link, cf = streaming
+    with caplog.at_level(logging.ERROR, logger="firmware_bridge.radio"):
+        cf.fail = "radio unplugged"
+        deadline = time.monotonic() + 2.0
+        while link.streaming and time.monotonic() < deadline:
+            time.sleep(0.005)
+    assert link.streaming is False
+    assert "setpoint stream stopped: radio unplugged" in [r.getMessage() for r in caplog.records]
+
+
+def test_a_stopped_link_refuses_commands_in_one_line(streaming: Any) -> None:
+    link, _ = streaming
+    link.stop_motors()
+    assert link.streaming is False and not link._thread.is_alive()  # the stream thread is joined
+    with pytest.raises(RadioError) as info:
+        link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    assert str(info.value) == "the link to fake://0 is not streaming"
+
+
+def test_a_link_never_opened_stops_quietly() -> None:
+    link = CrazyflieLink("fake://2")
+    link.stop_motors()
+    assert link.motors_stopped_at is not None and link.streaming is False
+
+
+def test_a_stop_that_cannot_be_sent_is_logged(streaming: Any, caplog: pytest.LogCaptureFixture) -> None:
+    link, cf = streaming
+    cf.fail = "radio unplugged"
+    with caplog.at_level(logging.ERROR, logger="firmware_bridge.radio"):
+        link.stop_motors()
+    assert "stop setpoint not sent: radio unplugged" in [r.getMessage() for r in caplog.records]
