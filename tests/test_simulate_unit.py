@@ -390,3 +390,39 @@ def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
     finally:
         signal.signal(signal.SIGINT, previous)
     assert _worker["controller"].design is design and not _worker["controller"].has_tube
+
+
+@pytest.mark.parametrize("runs", [0, -1, 1.5, True, "3"])
+def test_monte_carlo_wants_a_positive_integer_number_of_runs(design: TubeDesign, runs: Any) -> None:
+    with pytest.raises(ValueError) as info:
+        monte_carlo(design, line_reference(3), runs, processes=1, progress=False)
+    assert str(info.value) == f"runs = {runs!r}: expected a positive integer"
+
+
+def test_one_run_is_flown_in_this_process_by_default(design: TubeDesign) -> None:
+    """``processes`` defaults to ``min(runs, cores)``: a single run needs no pool."""
+    _worker.clear()
+    ref = line_reference(3)
+    monte_carlo(design, ref, 1, backend="clarabel", progress=False, controller="pd")
+    assert _worker["controller"].reference is ref
+
+
+def test_a_pool_worker_builds_the_asked_backend_and_library(design: TubeDesign, tmp_path: Any) -> None:
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        _init_pool_worker("tube", design, line_reference(3), "clarabel", None)
+        assert _worker["controller"].backend == "clarabel"
+        with pytest.raises(Exception, match="nothing-here"):
+            _init_pool_worker("tube", design, line_reference(3), "codegen", str(tmp_path / "nothing-here"))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_progress_shows_on_a_terminal_by_default(
+    design: TubeDesign, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
+    assert "line: episodes" in capsys.readouterr().err
