@@ -426,3 +426,26 @@ def test_progress_shows_on_a_terminal_by_default(
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
     assert "line: episodes" in capsys.readouterr().err
+
+
+def test_rms_pairs_each_state_with_its_own_reference_row() -> None:
+    """A reference that moves: the errors are (0, 1, 2) on x, 0 elsewhere, so RMS_x = sqrt(5/3)."""
+    ep = hand_episode()
+    x_ref = np.zeros((4, 6))
+    x_ref[:, 0] = [0.0, 1.0, 2.0, 3.0]
+    x = np.zeros((4, 6))
+    x[:, 0] = [0.0, 2.0, 4.0, 9.0]
+    moved = Episode(**{**vars(ep), "x": x, "x_ref": x_ref})
+    assert moved.rms_axis_mean_m() == pytest.approx(np.sqrt(5.0 / 3.0) / 3.0, abs=1e-15)
+
+
+def test_an_unknown_disturbance_names_the_known_ones() -> None:
+    with pytest.raises(ValueError) as info:
+        draw_disturbance("gaussian", W_MAX, np.random.default_rng(0))
+    assert str(info.value) == "unknown disturbance 'gaussian': expected one of none, uniform, vertex"
+
+
+def test_an_episode_is_seeded_with_0_by_default(design: TubeDesign) -> None:
+    default = run_episode(controller(design, line_reference(4)), disturbance="uniform")
+    zero = run_episode(controller(design, line_reference(4)), disturbance="uniform", seed=0)
+    np.testing.assert_array_equal(default.w, zero.w)
