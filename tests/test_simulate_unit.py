@@ -9,6 +9,7 @@ own plans, footnote 1's RMS on a hand-computed case, and the pooled Monte Carlo 
 from __future__ import annotations
 
 import itertools
+import signal
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +26,9 @@ from flatmpc.simulate import (
     ConstantYaw,
     Episode,
     SinusoidalYaw,
+    _init_pool_worker,
+    _partial,
+    _worker,
     draw_disturbance,
     monte_carlo,
     run_episode,
@@ -364,3 +368,84 @@ def test_monte_carlo_shows_progress_when_asked_or_on_a_terminal(
     for progress, shown in ((True, True), (False, False), (None, False)):  # None: stderr is no tty here
         monte_carlo(design, ref, 1, processes=1, backend="clarabel", progress=progress)
         assert ("line: episodes" in capsys.readouterr().err) == shown
+
+
+def test_an_interrupted_monte_carlo_summarizes_what_finished() -> None:
+    """The KeyboardInterrupt's one line: the finished episodes of the runs asked for, in cm."""
+    a = _metrics(0.01, 2, True, 1, 3, [1.0])
+    b = _metrics(0.03, 1, False, 2, 5, [2.0])
+    assert _partial([], 5) == "0 of 5 episodes finished"
+    assert _partial([a, b], 5) == (
+        "2 of 5 episodes finished: RMS error 2.00 cm (worst 3.00 cm), tube violations 3, "
+        "solver failures 6, floor crashes 1"
+    )
+    assert "tube violations n/a," in _partial([_metrics(0.01, None, False, 0, 3, [1.0])], 2)
+
+
+def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        _init_pool_worker("pd", design, line_reference(3), "clarabel", None)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert _worker["controller"].design is design and not _worker["controller"].has_tube
+
+
+@pytest.mark.parametrize("runs", [0, -1, 1.5, True, "3"])
+def test_monte_carlo_wants_a_positive_integer_number_of_runs(design: TubeDesign, runs: Any) -> None:
+    with pytest.raises(ValueError) as info:
+        monte_carlo(design, line_reference(3), runs, processes=1, progress=False)
+    assert str(info.value) == f"runs = {runs!r}: expected a positive integer"
+
+
+def test_one_run_is_flown_in_this_process_by_default(design: TubeDesign) -> None:
+    """``processes`` defaults to ``min(runs, cores)``: a single run needs no pool."""
+    _worker.clear()
+    ref = line_reference(3)
+    monte_carlo(design, ref, 1, backend="clarabel", progress=False, controller="pd")
+    assert _worker["controller"].reference is ref
+
+
+def test_a_pool_worker_builds_the_asked_backend_and_library(design: TubeDesign, tmp_path: Any) -> None:
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        _init_pool_worker("tube", design, line_reference(3), "clarabel", None)
+        assert _worker["controller"].backend == "clarabel"
+        with pytest.raises(Exception, match="nothing-here"):
+            _init_pool_worker("tube", design, line_reference(3), "codegen", str(tmp_path / "nothing-here"))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_progress_shows_on_a_terminal_by_default(
+    design: TubeDesign, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
+    assert "line: episodes" in capsys.readouterr().err
+
+
+def test_rms_pairs_each_state_with_its_own_reference_row() -> None:
+    """A reference that moves: the errors are (0, 1, 2) on x, 0 elsewhere, so RMS_x = sqrt(5/3)."""
+    ep = hand_episode()
+    x_ref = np.zeros((4, 6))
+    x_ref[:, 0] = [0.0, 1.0, 2.0, 3.0]
+    x = np.zeros((4, 6))
+    x[:, 0] = [0.0, 2.0, 4.0, 9.0]
+    moved = Episode(**{**vars(ep), "x": x, "x_ref": x_ref})
+    assert moved.rms_axis_mean_m() == pytest.approx(np.sqrt(5.0 / 3.0) / 3.0, abs=1e-15)
+
+
+def test_an_unknown_disturbance_names_the_known_ones() -> None:
+    with pytest.raises(ValueError) as info:
+        draw_disturbance("gaussian", W_MAX, np.random.default_rng(0))
+    assert str(info.value) == "unknown disturbance 'gaussian': expected one of none, uniform, vertex"
+
+
+def test_an_episode_is_seeded_with_0_by_default(design: TubeDesign) -> None:
+    default = run_episode(controller(design, line_reference(4)), disturbance="uniform")
+    zero = run_episode(controller(design, line_reference(4)), disturbance="uniform", seed=0)
+    np.testing.assert_array_equal(default.w, zero.w)
