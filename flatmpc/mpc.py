@@ -199,8 +199,26 @@ def build_condensed(design: TubeDesign) -> CondensedQCQP:
     return CondensedQCQP(H=H, A=A_in, b0=b0, Bp=Bp, L=L, Sx=Sx, N=N, m_z=m_z, m_v=m_v, S=S, s_Z=s_Z)
 
 
-def unpack(qp: CondensedQCQP, z: Array) -> tuple[Array, Array, Array, Array]:
-    """``(x0 (6,), v0 (3,), X (N+1, 6), V (N, 3))`` from the condensed variable ``z (n,)``."""
-    X = (qp.Sx @ z).reshape(qp.N + 1, 6)
-    V = z[6:].reshape(qp.N, 3)
-    return z[:6].copy(), z[6:9].copy(), X, V
+def solution_of(
+    qp: CondensedQCQP,
+    z: Array,
+    status: SolveStatus,
+    solve_us: float,
+    iterations: int = 0,
+    primal_residual: float = float("nan"),
+    dual_residual: float = float("nan"),
+) -> MpcSolution:
+    """The :class:`MpcSolution` of the condensed variable ``z (n,)``: ``x0``, ``v0``, the plans
+    ``X = Sx z (N+1, 6)`` (eq. 23a) and ``V (N, 3)``, and the cost of eq. 22, ``0.5 z'Hz``."""
+    return MpcSolution(
+        status=status,
+        x0=z[:6].copy(),
+        v0=z[6:9].copy(),
+        X=(qp.Sx @ z).reshape(qp.N + 1, 6),
+        V=z[6:].reshape(qp.N, 3),
+        objective=float(0.5 * z @ qp.H @ z),
+        iterations=iterations,
+        solve_us=solve_us,
+        primal_residual=primal_residual,
+        dual_residual=dual_residual,
+    )

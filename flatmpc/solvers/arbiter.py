@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike
 from scipy import linalg, optimize, sparse
 
 from flatmpc.flatness import Array
-from flatmpc.mpc import CondensedQCQP, MpcSolution, unpack
+from flatmpc.mpc import CondensedQCQP, MpcSolution, solution_of
 from flatmpc.status import SolveStatus
 
 log = logging.getLogger(__name__)
@@ -141,16 +141,11 @@ class ExactReference:
             status = SolveStatus.OPTIMAL
         else:
             z, self.last_mu, residual = np.full(self.qp.n, np.nan), float("nan"), float("nan")
-        x0, v0, X, V = unpack(self.qp, z)
-        return MpcSolution(
-            status=status,
-            x0=x0,
-            v0=v0,
-            X=X,
-            V=V,
-            objective=float(0.5 * z @ self.qp.H @ z),
-            iterations=0,
-            solve_us=1e6 * (time.perf_counter() - start),
+        return solution_of(
+            self.qp,
+            z,
+            status,
+            1e6 * (time.perf_counter() - start),
             primal_residual=float(max(0.0, np.max(self._A @ z - b))),
             dual_residual=residual,
         )

@@ -10,7 +10,7 @@ from numpy.typing import ArrayLike
 from scipy import sparse
 
 from flatmpc.flatness import Array
-from flatmpc.mpc import CondensedQCQP, MpcSolution, unpack
+from flatmpc.mpc import CondensedQCQP, MpcSolution, solution_of
 from flatmpc.status import SolveStatus
 
 
@@ -58,16 +58,12 @@ class ClarabelSolver:
             "MaxIterations": SolveStatus.ITERATION_LIMIT,
         }.get(str(sol.status), SolveStatus.NUMERICAL_FAILURE)
         z = np.asarray(sol.x, dtype=float)
-        x0, v0, X, V = unpack(self.qp, z)
-        return MpcSolution(
-            status=status,
-            x0=x0,
-            v0=v0,
-            X=X,
-            V=V,
-            objective=float(0.5 * z @ self.qp.H @ z),
+        return solution_of(
+            self.qp,
+            z,
+            status,
+            elapsed,
             iterations=int(sol.iterations),
-            solve_us=elapsed,
             primal_residual=float(sol.r_prim),
             dual_residual=float(sol.r_dual),
         )

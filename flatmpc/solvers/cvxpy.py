@@ -8,7 +8,7 @@ import numpy as np
 
 from flatmpc.errors import SolverUnavailableError
 from flatmpc.flatness import Array
-from flatmpc.mpc import CondensedQCQP, MpcSolution
+from flatmpc.mpc import CondensedQCQP, MpcSolution, solution_of
 from flatmpc.status import SolveStatus
 
 
@@ -50,14 +50,4 @@ class CvxpyClarabelSolver:
             else SolveStatus.NUMERICAL_FAILURE
         )
         z = np.asarray(self._z.value, dtype=float) if ok else np.full(self.qp.n, np.nan)
-        N = self.qp.N
-        return MpcSolution(
-            status=status,
-            x0=z[:6].copy(),
-            v0=z[6:9].copy(),
-            X=(self.qp.Sx @ z).reshape(N + 1, 6),
-            V=z[6:].reshape(N, 3),
-            objective=float(0.5 * z @ self.qp.H @ z),
-            iterations=0,
-            solve_us=elapsed,
-        )
+        return solution_of(self.qp, z, status, elapsed)
