@@ -296,6 +296,22 @@ def rig(
     return Rig(flight, world, link, log, stepped)
 
 
+def hide_mocap_at(r: Rig, t: float) -> dict[str, float]:
+    """Hide the drone from mocap at ``t``; the returned dict then holds the last visible pose's
+    height ``z``, time ``t`` and the tracker's vertical speed ``vz`` there."""
+    seen: dict[str, float] = {}
+
+    def hide() -> None:
+        last = r.flight.relay.last_visible
+        assert last is not None
+        seen["z"], seen["t"] = float(last.position[2]), last.receive_time_s
+        seen["vz"] = float(r.flight.relay.tracker.snapshot(last.receive_time_s)[0][5])
+        r.world.visible = False
+
+    r.world.at(t, hide)
+    return seen
+
+
 def min_jerk_z(z0: float, z1: float, duration: float, t: float) -> float:
     s = min(max(t / duration, 0.0), 1.0)
     return z0 + (z1 - z0) * (10 * s**3 - 15 * s**4 + 6 * s**5)
@@ -541,16 +557,7 @@ def test_mocap_lost_during_the_landing_descends_open_loop_from_the_last_height(
     design: TubeDesign, config: Config, caplog: pytest.LogCaptureFixture
 ) -> None:
     r = rig(design, config, 1.0)
-    seen: dict[str, float] = {}
-
-    def hide() -> None:
-        last = r.flight.relay.last_visible
-        assert last is not None
-        seen["z"], seen["t"] = float(last.position[2]), last.receive_time_s
-        seen["vz"] = float(r.flight.relay.tracker.snapshot(last.receive_time_s)[0][5])
-        r.world.visible = False
-
-    r.world.at(r.world.t + 1.5, hide)
+    seen = hide_mocap_at(r, r.world.t + 1.5)
     with caplog.at_level(logging.WARNING, logger="firmware_bridge.flight"):
         r.flight._land()
     said = re.fullmatch(
@@ -611,16 +618,7 @@ def test_without_any_pose_the_open_loop_landing_starts_from_the_fence_top(
 def test_mocap_lost_during_take_off_lands_open_loop(design: TubeDesign, config: Config) -> None:
     cfg = replace(FAST, takeoff_s=3.0)  # lost near the end of the climb, at 0.1 m/s up
     r = rig(design, config, 0.0, cfg=cfg, ref_z=1.0)
-    seen: dict[str, float] = {}
-
-    def hide() -> None:
-        last = r.flight.relay.last_visible
-        assert last is not None
-        seen["z"], seen["t"] = float(last.position[2]), last.receive_time_s
-        seen["vz"] = float(r.flight.relay.tracker.snapshot(last.receive_time_s)[0][5])
-        r.world.visible = False
-
-    r.world.at(r.world.t + 2.7, hide)
+    seen = hide_mocap_at(r, r.world.t + 2.7)
     r.flight._sequence()
     assert r.flight.monitor.events[0].event is SafetyEvent.MOCAP_LOST
     assert r.flight.phase is FlightPhase.DONE
