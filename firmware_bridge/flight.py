@@ -67,7 +67,7 @@ from firmware_bridge.errors import FlightError
 from firmware_bridge.estimator import ACCEPTED_UPDATES, MocapHealth, PoseTracker
 from firmware_bridge.flightlog import FlightLogWriter, StepRecord
 from firmware_bridge.mocap import QTM_DEFAULT_PORT, Pose, QualisysPoseSource
-from firmware_bridge.preflight import Check, estimator_check, supervisor_check, thrust_checks
+from firmware_bridge.preflight import Check, estimator_check, handover_check, supervisor_check, thrust_checks
 from firmware_bridge.radio import CrazyflieLink, DescentPlan, RadioConfig, RadioError
 from firmware_bridge.safety import SafetyAction, SafetyConfig, SafetyMonitor, SafetyVerdict
 from firmware_bridge.wire import Setpoint
@@ -485,7 +485,8 @@ class Flight:
     # --- checks -------------------------------------------------------------------------
     def preflight(self) -> list[Check]:
         """Battery, body visible, inside the geofence, reference inside it, design compatible,
-        thrust map, supervisor, then the estimator start (reset after poses flow, agreement)."""
+        reference at rest at both ends, thrust map, supervisor, then the estimator start (reset
+        after poses flow, agreement)."""
         cfg, checks = self.config, []
         deadline = self._clock() + cfg.telemetry_timeout_s
         while self.link.telemetry is None and self._clock() < deadline:
@@ -529,6 +530,7 @@ class Flight:
             )
         except FlatmpcError as exc:
             checks.append(Check("design and reference compatible", False, str(exc)))
+        checks.append(handover_check(self.controller.design, self.controller.reference))
         checks.extend(thrust_checks(self.link.config.thrust_map, self.controller.design.config.model))
         checks.append(supervisor_check(self.link, cfg.telemetry_timeout_s))
         checks.append(

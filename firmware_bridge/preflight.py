@@ -1,4 +1,5 @@
-"""The pre-flight checks that need the drone: thrust map, supervisor, onboard estimator start.
+"""The pre-flight checks that need the drone (thrust map, supervisor, onboard estimator start) and
+the reference's hand-overs.
 
 :meth:`firmware_bridge.flight.Flight.preflight` runs these after its own (battery, body visible,
 geofence, reference, design); each returns a :class:`Check` whose ``detail`` is one line for the
@@ -13,6 +14,8 @@ pilot.
 - :func:`estimator_check`: the Kalman estimator is reset only once poses flow to the drone, with the
   mocap yaw as ``kalman.initialYaw`` (after a reset the firmware otherwise assumes +x), and the
   drone's own ``stateEstimate`` must then agree with mocap within a tolerance before take-off.
+- :func:`handover_check`: the take-off ends at rest on the reference's first point and the landing
+  starts at rest, so the reference must start and end (nearly) at rest.
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ from firmware_bridge.radio import (
 )
 from firmware_bridge.wire import ThrustMap, hover_problem, thrust_limit_problem
 from flatmpc.config import ModelConfig
+from flatmpc.controller import largest_step
+from flatmpc.reference import Reference
+from flatmpc.synthesis import TubeDesign
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,36 @@ def thrust_checks(thrust_map: ThrustMap, model: ModelConfig) -> list[Check]:
         ),
         Check("hover thrust in range", hover_issue is None, hover_issue or f"hover at {hover:.0f}"),
     ]
+
+
+def handover_check(design: TubeDesign, reference: Reference) -> Check:
+    """The take-off hands over at rest to ``x_ref_0``, and the landing starts at rest from
+    ``x_ref_K``: the tracking error ``x~`` (eq. 20) jumps there by the reference's velocity. Each
+    jump must lie in ``Z`` (eq. 23b), an error the tube tolerates at every step; a reference that
+    starts or ends in motion would otherwise begin its tracking outside the tube, or end it with a
+    jump the landing brakes."""
+    issues, speeds = [], []
+    for where, x in (("starts", reference.x_ref[0]), ("ends", reference.x_ref[-1])):
+        jump = np.zeros(6)
+        jump[1::2] = x[1::2]  # Z is symmetric: the sign of the jump does not matter
+        speed = float(np.linalg.norm(x[1::2]))
+        speeds.append(f"{where} at {speed:.3f} m/s")
+        if not design.Z.contains(jump[None, :])[0]:
+            held = largest_step(np.zeros(6), jump, design.Z) * speed  # the part of it Z holds
+            issues.append(
+                f"{where} moving at ({', '.join(f'{v:.3f}' for v in x[1::2])}) m/s "
+                f"(Z holds at most {held:.3f} m/s that way)"
+            )
+    name = "reference starts and ends at rest"
+    if issues:
+        return Check(
+            name,
+            False,
+            f"reference {reference.name!r} {' and '.join(issues)}: the take-off hands over and the "
+            "landing starts at rest, and that jump in the error must lie in the tube Z; "
+            "bring the reference to rest at both ends",
+        )
+    return Check(name, True, f"{', '.join(speeds)} (inside Z)")
 
 
 def supervisor_check(link: CrazyflieLink, timeout_s: float) -> Check:

@@ -114,7 +114,9 @@ class TubeController:
         backend: "codegen" (the generated C solver, default), "clarabel" or "casadi".
         library: where the compiled solver lives (default: :func:`~flatmpc.solvers.resolve_library`).
 
-    After the reference's last sample the controller holds its final state (hover, ``v_ref = 0``).
+    After the reference's last sample the controller holds its final state with ``v_ref = 0``: a
+    hover for a reference that ends at rest, which a flight requires
+    (:func:`firmware_bridge.preflight.handover_check`).
     ``has_tube`` says whether the one-step tube check applies (False for the nominal baseline).
     """
 
