@@ -213,7 +213,7 @@ class StreamStats:
 
     Attributes:
         sent: setpoints sent (unlock included).
-        rate_hz: sent / duration between the first and the last.
+        rate_hz: setpoints per second of the flight's stream (:meth:`CrazyflieLink.stats`).
         period_ms_mean, jitter_ms: mean and standard deviation of the send intervals, ms.
         max_gap_ms: largest interval, ms.
         latency_ms_median, latency_ms_p99: delay from :meth:`CrazyflieLink.set_command` being
@@ -273,6 +273,7 @@ class CrazyflieLink:
         self._error: str | None = None
         self._stopped = False
         self._flew = False
+        self._flight_from = 0  # index in _send_times of the first setpoint with thrust
         self.motors_stopped_at: float | None = None
         """``time.monotonic()`` of the stop setpoint, or None."""
         self._estimate: DroneEstimate | None = None
@@ -468,7 +469,8 @@ class CrazyflieLink:
         assert self._cf is not None
         self._cf.commander.send_setpoint(setpoint.roll_deg, setpoint.pitch_deg, setpoint.yaw, setpoint.thrust)
         now = time.monotonic()
-        self._flew = self._flew or setpoint.thrust > 0
+        if setpoint.thrust > 0 and not self._flew:
+            self._flew, self._flight_from = True, len(self._send_times)
         self._send_times.append(now)
         self._next_due = now + 1.0 / self.config.rate_hz
 
@@ -654,14 +656,17 @@ class CrazyflieLink:
         return recent / window_s
 
     def stats(self) -> StreamStats:
-        """Rate, jitter and latency of the setpoints sent so far."""
+        """Rate, jitter and latency of the setpoints sent so far: ``sent`` counts them all, the
+        intervals are those of the flight's stream, from the first setpoint with thrust on (the
+        unlock and the zero setpoints of the pre-flight move no motor), or of all if none had any."""
         with self._lock:
-            times = np.array(self._send_times)
+            count = len(self._send_times)
+            times = np.array(self._send_times[self._flight_from :])
             latencies = np.array(self._latencies) * 1e3
         gaps = np.diff(times) * 1e3 if times.size > 1 else np.zeros(1)
         duration = times[-1] - times[0] if times.size > 1 else 0.0
         return StreamStats(
-            sent=int(times.size),
+            sent=count,
             rate_hz=(times.size - 1) / duration if duration > 0 else 0.0,
             period_ms_mean=float(gaps.mean()),
             jitter_ms=float(gaps.std()),
