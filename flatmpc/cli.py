@@ -13,11 +13,12 @@ import json
 import logging
 import math
 import os
+import shlex
 import sys
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from flatmpc.invariant import Progress
 from flatmpc.reference import Reference, by_name
 from flatmpc.simulate import DISTURBANCES
 from flatmpc.solvers.backend import BACKENDS
+
+if TYPE_CHECKING:
+    from firmware_bridge.flight import FlightResult
 
 log = logging.getLogger("flatmpc")
 
@@ -406,27 +410,42 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if args.json:
         print_json(out)
     else:
-        print(f"flew {reference.name} on the {where}: outcome {result.outcome}, {result.duration_s:.1f} s")
-        print(f"  RMS position error while tracking: {100 * result.rms_norm_m:.2f} cm")
-        print(
-            f"  setpoints: {result.setpoints_sent} at {result.setpoint_rate_hz:.1f} Hz "
-            f"(jitter {result.setpoint_jitter_ms:.2f} ms, max gap {result.setpoint_max_gap_ms:.1f} ms)"
-        )
-        print(
-            f"  mocap frame -> setpoint latency: median {result.latency_ms_median:.2f} ms, "
-            f"p99 {result.latency_ms_p99:.2f} ms"
-        )
-        for event in result.safety_events:
-            print(
-                f"  SAFETY {event['event']} -> {event['action']} at {event['t_s']:.2f} s: {event['reason']}"
-            )
-        if result.motor_stop is not None:
-            m = result.motor_stop
-            print(f"  motors stopped at {m['z_m']:.3f} m, vz {m['vz_mps']:.2f} m/s ({m['cause']})")
-        if result.log_cut_short:
-            print(f"  LOG CUT SHORT: {result.log_cut_short}")
-        print(f"  log: {result.log_path}")
+        print("\n".join(flight_report(result, f"flew {reference.name} on the {where}")))
     return 0 if result.outcome == "done" and not result.safety_events else 1
+
+
+def flight_report(result: FlightResult, title: str) -> list[str]:
+    """The lines ``flatmpc fly`` prints after a flight (without ``--json``): outcome, tracking, the
+    stream, the honest tube count with whether ``w`` stayed in ``W`` (the tube's premise, eq. 21),
+    safety events, the motor stop and the log."""
+    lines = [
+        f"{title}: outcome {result.outcome}, {result.duration_s:.1f} s",
+        f"  RMS position error while tracking: {100 * result.rms_norm_m:.2f} cm",
+        f"  setpoints: {result.setpoints_sent} at {result.setpoint_rate_hz:.1f} Hz "
+        f"(jitter {result.setpoint_jitter_ms:.2f} ms, max gap {result.setpoint_max_gap_ms:.1f} ms)",
+        f"  mocap frame -> setpoint latency: median {result.latency_ms_median:.2f} ms, "
+        f"p99 {result.latency_ms_p99:.2f} ms",
+    ]
+    if result.tube_steps:
+        lines.append(
+            f"  tube (on the bridge's estimates): {result.tube_violations} violations in "
+            f"{result.tube_steps} steps; w outside W on {100 * result.w_outside_fraction:.0f} % of them "
+            f"(largest |w_i|/w_max,i {result.w_max_ratio:.2f})"
+        )
+        if result.w_outside_fraction > 0:
+            lines.append(
+                "  the tube is guaranteed only for w in W: fit W to this flight with "
+                f"`flatmpc calibrate {shlex.quote(result.log_path)} --out FILE.toml`"
+            )
+    for e in result.safety_events:
+        lines.append(f"  SAFETY {e['event']} -> {e['action']} at {e['t_s']:.2f} s: {e['reason']}")
+    if result.motor_stop is not None:
+        m = result.motor_stop
+        lines.append(f"  motors stopped at {m['z_m']:.3f} m, vz {m['vz_mps']:.2f} m/s ({m['cause']})")
+    if result.log_cut_short:
+        lines.append(f"  LOG CUT SHORT: {result.log_cut_short}")
+    lines.append(f"  log: {result.log_path}")
+    return lines
 
 
 def cmd_log_plot(args: argparse.Namespace) -> int:
