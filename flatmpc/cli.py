@@ -434,8 +434,8 @@ def flight_report(result: FlightResult, title: str) -> list[str]:
         )
         if result.w_outside_fraction > 0:
             lines.append(
-                "  the tube is guaranteed only for w in W: fit W to this flight with "
-                f"`flatmpc calibrate {shlex.quote(result.log_path)} --out FILE.toml`"
+                "  the tube is guaranteed only for w in W: fit W to logged flights with "
+                f"`flatmpc calibrate {shlex.quote(result.log_path)} [MORE LOGS] --margin M --out FILE.toml`"
             )
     for e in result.safety_events:
         lines.append(f"  SAFETY {e['event']} -> {e['action']} at {e['t_s']:.2f} s: {e['reason']}")
