@@ -47,7 +47,8 @@ def test_w_outside_w_says_the_guarantee_does_not_cover_it_and_how_to_fit_w() -> 
         "14 violations in 125 steps; w outside W on 48 % of them (largest |w_i|/w_max,i 15.90)"
     )
     assert "guaranteed only for w in W" in advice
-    assert "`flatmpc calibrate 'logs/my flight.csv' [MORE LOGS] --margin M --out FILE.toml`" in advice  # quoted for the shell
+    command = "`flatmpc calibrate 'logs/my flight.csv' [MORE LOGS] --margin M --out FILE.toml`"
+    assert command in advice  # the log's path quoted for the shell
 
 
 def test_a_flight_without_tracking_steps_has_no_tube_line() -> None:
