@@ -53,6 +53,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent import futures
 from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -446,6 +447,13 @@ class Flight:
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self._clock, self._sleep = clock, sleep  # a seam for tests: the sequencer's time
+        # in real time a slice of waiting for the control step ends as soon as the step is done
+        # (a sleep would send its command up to poll_s late); a test's clock sleeps its slices
+        self._wait_step: Callable[[Future[Command], float], object] = (
+            (lambda future, dt: futures.wait([future], timeout=dt))
+            if sleep is time.sleep
+            else (lambda future, dt: sleep(dt))
+        )
         self.link = link
         self.relay = relay
         self.controller = controller
@@ -655,7 +663,11 @@ class Flight:
         while not self._interrupted(action) and self._clock() < t:
             if future is not None and future.done():
                 break
-            self._sleep(min(self.config.poll_s, max(0.0, t - self._clock())))
+            dt = min(self.config.poll_s, max(0.0, t - self._clock()))
+            if future is None:
+                self._sleep(dt)
+            else:
+                self._wait_step(future, dt)
             action = self._observe()
         return action
 
