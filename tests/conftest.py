@@ -31,6 +31,7 @@ REALTIME_MODULES = {
     "test_flight.py",
     "test_latency.py",
     "test_mocap.py",
+    "test_mock_camera.py",
     "test_mock_crazyflie.py",
     "test_radio.py",
     "test_sim_firmware.py",

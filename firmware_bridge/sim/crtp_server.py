@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import random
 import select
 import socket
@@ -31,7 +32,8 @@ logger = logging.getLogger(__name__)
 LINK_SOURCE_NAME = b"Bitcraze Crazyflie"
 """What cflib's ``PlatformService`` expects in the link-source reply (port 15 ch 1)."""
 MAX_CATCH_UP_S = 0.25
-"""Longest physics step the mock takes to catch up after the OS starved its thread, s."""
+"""Ticks the mock integrates at once to catch up after the OS starved its thread, and its longest
+single step beyond them, s (a longer starvation is lost: the drone pauses)."""
 MAX_PAYLOAD = 30
 """CRTP payload limit, bytes (cflib ``CRTPPacket.MAX_DATA_SIZE``)."""
 LOG_BLOCK_MAX_BYTES = 26
@@ -92,6 +94,7 @@ class CrtpServer:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._running = False
+        self._next_tick = time.monotonic()
         self._client: tuple[str, int] | None = None
         self._rng = random.Random(seed)
         self._t0 = time.monotonic()
@@ -164,28 +167,34 @@ class CrtpServer:
 
     # --- the loop -----------------------------------------------------------------------
     def _run(self) -> None:
-        dt = 1.0 / self.rate_hz
-        next_tick = time.monotonic()
         while self._running:
-            timeout = max(0.0, next_tick - time.monotonic())
+            timeout = max(0.0, self._next_tick - time.monotonic())
             try:
                 readable, _, _ = select.select([self._sock], [], [], timeout)
             except (OSError, ValueError):
                 return
             if readable:
                 self._receive()
+            self.catch_up()
+
+    def catch_up(self) -> None:
+        """Integrate the drone up to now: the ticks due (at most :data:`MAX_CATCH_UP_S` of them),
+        then what the OS starved this thread of beyond that in one step of at most as long (the
+        clock is kept). The loop calls it
+        after each wait; an observer calls it before it reads the state, so that what a camera
+        sees is where the drone is now, not where it was when this thread last ran."""
+        dt = 1.0 / self.rate_hz
+        with self._lock:
+            if not self._running:  # not started, or closed (its socket with it)
+                return
             now = time.monotonic()
-            steps = 0
-            while now >= next_tick and steps < 50:
-                with self._lock:
-                    self._step(dt)
-                next_tick += dt
-                steps += 1
-            backlog = now - next_tick
-            if backlog > 0.1:  # starved of CPU: integrate the backlog in one step, keep the clock
-                with self._lock:
-                    self._step(min(backlog, MAX_CATCH_UP_S))
-                next_tick = now
+            for _ in range(math.ceil(MAX_CATCH_UP_S * self.rate_hz)):
+                if now < self._next_tick:
+                    return
+                self._step(dt)
+                self._next_tick += dt
+            self._step(min(now - self._next_tick, MAX_CATCH_UP_S))
+            self._next_tick = now
 
     def _step(self, dt: float) -> None:
         self._tick(dt)

@@ -38,7 +38,8 @@ class SimulatedRig:
         self.mock = MockCrazyflie(settings)
         self.qtm_rate_hz = qtm_rate_hz
 
-        def body() -> tuple[np.ndarray, np.ndarray]:
+        def body() -> tuple[np.ndarray, np.ndarray]:  # the camera sees the drone as it is now
+            self.mock.catch_up()
             s = self.mock.state()
             return s.x[0::2].copy(), s.attitude.copy()
 
