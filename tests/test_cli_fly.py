@@ -114,34 +114,6 @@ def test_a_failing_disk_lands_and_the_sidecar_says_the_log_was_cut_short(tmp_pat
     assert log.meta["cut_short"] == out["log_cut_short"] and log.complete
 
 
-def test_thrust_maps_that_cannot_fly_the_design_are_refused() -> None:
-    base = ("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7", "--qtm", "127.0.0.1", "--body", "cf")
-    for option, reason in [
-        (("--mass", "0.032", "--hover-thrust", "41800"), "below the design's T_max"),
-        (("--mass", "0.06"), "hover thrust"),
-        (("--mass", "10"), "hover thrust"),
-    ]:
-        res = run(*base, *option, "--backend", "clarabel")
-        assert res.returncode == 2 and reason in res.stderr, res.stderr
-        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
-
-
-def test_fault_drills_are_for_the_mock_only() -> None:
-    res = run("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7", "--fault", "sigint@1")
-    assert res.returncode == 2 and "drills on the mock" in res.stderr
-
-
-def test_a_malformed_fault_is_a_one_line_error() -> None:
-    res = run("fly", "--fault", "meteor@3", "--backend", "clarabel")
-    assert res.returncode == 2 and "meteor" in res.stderr and "Traceback" not in res.stderr
-
-
-def test_hardware_needs_the_mocap_options() -> None:
-    res = run("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7")
-    assert res.returncode == 2 and "--qtm HOST and --body NAME" in res.stderr
-    assert "Traceback" not in res.stderr
-
-
 def test_absent_qtm_is_a_clear_error(tmp_path: Path) -> None:
     res = run(
         "fly", "--uri", "udp://127.0.0.1:9", "--qtm", "127.0.0.1", "--body", "cf", "--log", str(tmp_path)
@@ -149,10 +121,3 @@ def test_absent_qtm_is_a_clear_error(tmp_path: Path) -> None:
     assert res.returncode == 2, res.stderr
     assert "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and "QTM at 127.0.0.1" in res.stderr
-
-
-def test_log_plot_of_a_non_log_file(tmp_path: Path) -> None:
-    bad = tmp_path / "x.csv"
-    bad.write_text("a,b\n1,2\n")
-    res = run("log", "plot", str(bad))
-    assert res.returncode == 2 and "not a flatmpc flight log" in res.stderr

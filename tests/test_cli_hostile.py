@@ -80,6 +80,20 @@ def _argv(*argv: str, design: str | None = None) -> Setup:
     return setup
 
 
+RADIO = "radio://0/80/2M/E7E7E7E7E7"
+"""A Crazyradio URI: every ``fly --uri`` case is refused before any radio is opened."""
+
+
+def _fly(*argv: str) -> Setup:
+    """``flatmpc fly`` with the Ref. 2 design on Clarabel (the refusals come before any flight)."""
+    return _argv("fly", "--design", "DESIGN", "--backend", "clarabel", *argv)
+
+
+def _hardware(*thrust: str) -> Setup:
+    """``flatmpc fly`` on real hardware with the thrust map of ``thrust``: refused before connecting."""
+    return _fly("--uri", RADIO, "--qtm", "127.0.0.1", "--body", "cf", *thrust)
+
+
 def _read_only(*argv: str) -> Setup:
     def setup(tmp: Path, designs: dict[str, Path]) -> list[str]:
         if os.geteuid() == 0:
@@ -265,6 +279,16 @@ CASES: list[tuple[str, Setup, tuple[str, ...]]] = [
     ("bench --trajectories 0", _argv("bench", "--trajectories", "0"), ("--trajectories",)),
     ("fly --mass 0", _argv("fly", "--mass", "0"), ("--mass",)),
     ("fly --seed -3", _argv("fly", "--seed", "-3"), ("--seed",)),
+    ("fly --fault meteor@3", _fly("--fault", "meteor@3"), ("meteor",)),
+    ("fly --uri --fault", _fly("--uri", RADIO, "--fault", "sigint@1"), ("drills on the mock",)),
+    ("fly --uri without --qtm", _fly("--uri", RADIO), ("--qtm HOST and --body NAME",)),
+    (
+        "thrust map under T_max",
+        _hardware("--mass", "0.032", "--hover-thrust", "41800"),
+        ("below the design's T_max",),
+    ),
+    ("thrust map too light", _hardware("--mass", "0.06"), ("hover thrust",)),
+    ("thrust map too heavy", _hardware("--mass", "10"), ("hover thrust",)),
     ("unknown option", _argv("sim", "--frobnicate"), ("unrecognized",)),
     # --library that is not a solver
     (
@@ -287,7 +311,11 @@ CASES: list[tuple[str, Setup, tuple[str, ...]]] = [
     ("calibrate a log not UTF-8", _file("l.csv", b"\xff\xfe,a\n", "calibrate", "l.csv"), ("l.csv",)),
     ("calibrate a trace with a NUL", _file("l.csv", b"t,k\n\x00,1\n", "calibrate", "l.csv"), ("l.csv",)),
     ("log missing", _argv("log", "plot", "none.csv"), ("none.csv",)),
-    ("log not a log", _file("f.csv", b"a,b\n1,2\n", "log", "plot", "f.csv", "--out", "figs"), ("header",)),
+    (
+        "log not a log",
+        _file("f.csv", b"a,b\n1,2\n", "log", "plot", "f.csv", "--out", "figs"),
+        ("not a flatmpc flight log", "header"),
+    ),
     ("log non-numeric cell", _log([_log_row(), _log_row(t="zero")]), ("column t",)),
     ("log corrupt sidecar", _log([_log_row()], b"{broken"), ("sidecar",)),
     (

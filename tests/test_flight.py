@@ -29,7 +29,7 @@ from firmware_bridge.flightlog import read_flight_log
 from firmware_bridge.radio import PoseForwarding, RadioConfig
 from firmware_bridge.safety import SafetyConfig
 from firmware_bridge.sim import fly_in_simulation
-from firmware_bridge.sim.mock_crazyflie import MockCrazyflie, MockSettings
+from firmware_bridge.sim.mock_crazyflie import MockCrazyflie, MockSettings, MotorStopCause
 from firmware_bridge.sim.mock_qtm import MockQtmServer
 from flatmpc.command import Command
 from flatmpc.config import Config
@@ -89,6 +89,8 @@ MAX_DESCENT_BOUND = 0.75
 open-loop one holds 0.3 m/s). A free fall from 0.5 m reaches 3.1 m/s."""
 TOUCHDOWN_BOUND = 0.5
 """Stated bound on the true vertical speed at touchdown, m/s."""
+TOUCHDOWN_Z_M = 0.08
+"""The issue's bound on the mock's true height when the motors stop after a landing, m."""
 
 
 def hover(config: Config, z: float, seconds: float = 3.0) -> Reference:
@@ -382,7 +384,7 @@ def test_hardware_path_flies_twice_in_one_power_cycle(
     """``fly_hardware`` only needs a URI and a QTM address: point it at the mocks, fly twice.
 
     Each flight ends with the stop and notify-setpoint-stop, so the running mock's supervisor
-    does not lock and the second flight's pre-flight passes and it tracks too.
+    does not lock and the second flight's pre-flight passes, it tracks and touches down too.
     """
     controller = TubeController(controller_factory().design, hover(config, 0.5, 2.0), backend="clarabel")
     start = controller.reference.x_ref[0]
@@ -403,6 +405,9 @@ def test_hardware_path_flies_twice_in_one_power_cycle(
             results = [first, second]
     for result in results:
         assert result.outcome == "done" and result.rms_norm_m < RMS_BOUND_M
+    # the mock's own record: each flight's motors stopped by the stop setpoint, on the floor
+    assert [s.cause for s in mock.motor_stops] == [MotorStopCause.STOP_SETPOINT] * 2
+    assert all(s.z < TOUCHDOWN_Z_M and abs(s.vz) < TOUCHDOWN_BOUND for s in mock.motor_stops)
     assert results[0].log_path != results[1].log_path
     meta = read_flight_log(results[1].log_path).meta
     assert meta["uris"]["radio"] == mock.uri and meta["simulated"] is False

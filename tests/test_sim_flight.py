@@ -1,7 +1,8 @@
-"""Simulated flights with fault drills, and two flights in one power cycle (firmware_bridge.sim.flight).
+"""Simulated flights with fault drills, and a second flight on a locked drone (firmware_bridge.sim.flight).
 
 The real flight stack against the mock firmware (cflib over loopback UDP) and the fake QTM
-(qtm-rt over TCP); the mock's own record of when and how the motors stopped is the judge.
+(qtm-rt over TCP); the mock's own record of when and how the motors stopped is the judge. Two
+good flights in one power cycle: ``test_flight.py`` (``fly_hardware`` on the mocks).
 """
 
 from __future__ import annotations
@@ -28,8 +29,6 @@ pytestmark = pytest.mark.slow
 FAST = FlightConfig(takeoff_s=1.5, settle_s=0.3)
 TOUCHDOWN_Z_M, TOUCHDOWN_VZ_MPS = 0.08, 0.5
 """The issue's bound on the mock's true state when the motors stop after a landing."""
-RMS_BOUND_M = 0.06
-"""Tracking RMS bound of the shortened Ref. 2 on the mock with drag and rotor lag."""
 
 
 @pytest.fixture(scope="module")
@@ -67,17 +66,6 @@ def test_radio_loss_ends_in_the_firmware_watchdog(controller_factory: Any, tmp_p
     assert result.motor_stop is not None and result.motor_stop["cause"] == "watchdog"
     assert 4.0 + 2.0 <= result.motor_stop["t_s"] < 4.0 + 2.0 + 0.1  # type: ignore[operator]
     assert result.motor_stop["z_m"] > 0.3  # type: ignore[operator]  # from the air
-
-
-def test_two_flights_on_one_running_mock_both_track(controller_factory: Any, tmp_path: Path) -> None:
-    ctl = controller_factory()
-    with SimulatedRig.below_start(ctl) as rig:
-        first = fly_in_simulation(ctl, tmp_path / "1", FAST, rig=rig)
-        second = fly_in_simulation(controller_factory(), tmp_path / "2", FAST, rig=rig)
-    for n, result in enumerate((first, second), 1):
-        assert result.outcome == "done", (n, result.safety_events)
-        assert result.rms_norm_m < RMS_BOUND_M
-        assert result.motor_stop is not None and result.motor_stop["z_m"] < TOUCHDOWN_Z_M  # type: ignore[operator]
 
 
 def test_second_flight_is_refused_when_the_first_left_the_drone_locked(
