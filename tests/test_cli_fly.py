@@ -58,19 +58,24 @@ def _hover_reference(path: Path, seconds: float = 6.0) -> Path:
     return path
 
 
+DRILL_AT_S = 4.5
+"""When the drills below play, s from the take-off: 0.5 s into the hover (take-off 3 s, settle 1 s)."""
+
+
 @pytest.mark.parametrize(
     ("fault", "event"),
     [
-        ("mocap-loss@6", "mocap_lost"),
-        ("low-battery@6", "low_battery"),
-        ("stall@6:3", "control_stall"),
-        ("sigint@6", "operator_land"),
+        ("mocap-loss", "mocap_lost"),
+        ("low-battery", "low_battery"),
+        ("stall", "control_stall"),
+        ("sigint", "operator_land"),
     ],
 )
 def test_fault_drill_lands_and_reports_the_event_everywhere(tmp_path: Path, fault: str, event: str) -> None:
     ref = _hover_reference(tmp_path / "hover.csv")
+    drill = f"{fault}@{DRILL_AT_S}" + (":3" if fault == "stall" else "")
     res = run(
-        "fly", "--ref", str(ref), "--backend", "clarabel", "--log", str(tmp_path), "--fault", fault, "--json"
+        "fly", "--ref", str(ref), "--backend", "clarabel", "--log", str(tmp_path), "--fault", drill, "--json"
     )
     assert res.returncode == 1, res.stderr  # a safety landing is not a clean flight
     out = json.loads(res.stdout)  # stdout is exactly one JSON object
@@ -80,7 +85,8 @@ def test_fault_drill_lands_and_reports_the_event_everywhere(tmp_path: Path, faul
     # a loaded CI machine may add an event of its own (e.g. mocap frames late): look for ours
     ours = next((e for e in out["safety_events"] if e["event"] == event), None)
     assert ours is not None, f"the drill did not play: {out['safety_events']}"
-    assert ours["action"] == "LAND" and ours["t_s"] > 5.0
+    # the flight's clock starts just before the take-off's first setpoint, the drill's at it
+    assert ours["action"] == "LAND" and ours["t_s"] >= DRILL_AT_S
     assert all(e["action"] == "LAND" for e in out["safety_events"])
     log = read_flight_log(out["log_path"])
     assert event in set(log["safety_event"])

@@ -38,6 +38,8 @@ from flatmpc.reference import Reference, circle
 from flatmpc.status import SolveStatus
 from flatmpc.synthesis import synthesize
 
+from .quick_mock import QUICK_MOCK
+
 pytestmark = pytest.mark.slow
 
 RMS_BOUND_M = 0.06
@@ -65,7 +67,11 @@ def controller_factory(config: Config) -> Any:
 def test_shortened_ref2_flies_within_the_bound(controller_factory: Any, tmp_path: Path) -> None:
     mocks: list[MockCrazyflie] = []
     result = fly_in_simulation(
-        controller_factory(), tmp_path, FAST, on_ready=lambda flight, mock, qtm: mocks.append(mock)
+        controller_factory(),
+        tmp_path,
+        FAST,
+        settings=QUICK_MOCK,
+        on_ready=lambda flight, mock, qtm: mocks.append(mock),
     )
     assert result.outcome == "done" and result.safety_events == []
     assert result.rms_norm_m < RMS_BOUND_M
@@ -165,7 +171,7 @@ def test_every_land_cause_is_a_controlled_descent_then_the_stop(
         # preflight takes ~0.5 s; the fault comes about 1 s into the hover
         threading.Timer(0.5 + cfg.takeoff_s + cfg.settle_s + 1.0, fire).start()
 
-    result = fly_in_simulation(controller, tmp_path, cfg, on_ready=on_ready)
+    result = fly_in_simulation(controller, tmp_path, cfg, settings=QUICK_MOCK, on_ready=on_ready)
     mock, flight = seen["mock"], seen["flight"]
     p = seen["profile"].array()
     t, z, vz = p[:, 0], p[:, 1], p[:, 2]
@@ -221,7 +227,7 @@ def test_ctrl_c_during_a_stall_lands_then_a_second_one_stops_within_100_ms(
         threading.Timer(t_fault + 0.05, interrupt, ("first",)).start()
         threading.Timer(t_fault + 0.6, interrupt, ("second",)).start()
 
-    result = fly_in_simulation(controller, tmp_path, cfg, on_ready=on_ready)
+    result = fly_in_simulation(controller, tmp_path, cfg, settings=QUICK_MOCK, on_ready=on_ready)
     flight, mock = seen["flight"], seen["mock"]
     events = {e["event"]: e for e in result.safety_events}
     assert events["operator_land"]["t_s"] + flight._t0 - seen["first"][0] < 0.1
@@ -253,7 +259,7 @@ def test_the_stream_watchdog_descends_when_the_main_thread_is_blocked(
         seen["block_at"] = time.monotonic() + 0.5 + cfg.takeoff_s + cfg.settle_s + 1.0
         flight._observe = blocked  # type: ignore[method-assign]
 
-    fly_in_simulation(controller, tmp_path, cfg, on_ready=on_ready)
+    fly_in_simulation(controller, tmp_path, cfg, settings=QUICK_MOCK, on_ready=on_ready)
     mock, link = seen["mock"], seen["flight"].link
     assert link.plan_reason == "watchdog"
     ts = controller.design.ts
@@ -284,7 +290,7 @@ def test_a_second_signal_stops_the_motors_within_100_ms(
         threading.Timer(2.8, interrupt).start()
         threading.Timer(3.0, interrupt).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     assert result.outcome == "stopped"
     assert [e["event"] for e in result.safety_events] == ["operator_land", "operator_stop"]
     assert sig.name in result.safety_events[1]["reason"]
@@ -310,7 +316,7 @@ def test_a_large_geofence_breach_stops_the_motors(controller_factory: Any, tmp_p
 
         threading.Timer(2.8, push).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     event = result.safety_events[0]
     assert event["event"] == "flyaway" and event["action"] == "STOP"
     assert result.outcome == "stopped"
@@ -332,7 +338,7 @@ def test_mute_drone_in_flight_is_a_radio_error(controller_factory: Any, tmp_path
 
         threading.Timer(2.8, mute).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     # a loaded machine may add a LAND of its own first (a late mocap frame); the STOP is the radio's
     event = next(e for e in result.safety_events if e["action"] == "STOP")
     assert event["event"] == "radio_error" and "no telemetry" in event["reason"]
@@ -358,7 +364,7 @@ def test_garbage_from_radio_and_qtm_does_not_crash_the_flight(
 
         threading.Timer(2.5, qtm_garbage).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     assert result.outcome == "done"
     assert result.rms_norm_m < RMS_BOUND_M
 
@@ -374,7 +380,7 @@ def test_low_battery_fails_the_preflight_and_never_spins_the_motors(
         time.sleep(0.3)  # a log period
 
     with pytest.raises(FlightError, match="battery"):
-        fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+        fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     assert all(s.wire.thrust == 0 for s in mocks[0].received()[0])
 
 

@@ -22,6 +22,8 @@ from flatmpc.controller import TubeController
 from flatmpc.reference import circle
 from flatmpc.synthesis import synthesize
 
+from .quick_mock import QUICK_MOCK
+
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 STATE = ("x", "vx", "y", "vy", "z", "vz")
@@ -32,7 +34,8 @@ def test_a_push_beyond_W_leaves_the_tube_and_the_log_agrees(config: Config, tmp_
     design = synthesize(config, V_ref=reference.vref_box())
     fast = FlightConfig(takeoff_s=1.5, settle_s=0.3)
     controller = TubeController(design, reference, backend="clarabel")
-    result = fly_in_simulation(controller, tmp_path, fast, faults=[parse_fault("fence@5:0.2")])
+    faults = [parse_fault("fence@5:0.2")]
+    result = fly_in_simulation(controller, tmp_path, fast, faults=faults, settings=QUICK_MOCK)
     assert result.outcome == "done"
     assert result.tube_violations > 0 and result.w_max_ratio > 5.0
 

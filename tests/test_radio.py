@@ -15,10 +15,12 @@ from firmware_bridge.sim.mock_crazyflie import MockCrazyflie, MockSettings, Watc
 from firmware_bridge.wire import ThrustMap
 from flatmpc.command import Command
 
+from .quick_mock import QUICK_MOCK
+
 
 @pytest.fixture
 def mock() -> Iterator[MockCrazyflie]:
-    with MockCrazyflie() as m:
+    with MockCrazyflie(QUICK_MOCK) as m:
         yield m
 
 

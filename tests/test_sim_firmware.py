@@ -20,13 +20,14 @@ from firmware_bridge.sim.onboard_estimate import OnboardEstimate
 from firmware_bridge.sim.power import PowerManager, PowerState
 from firmware_bridge.sim.supervisor import Condition, Supervisor, SupervisorState, next_state
 from firmware_bridge.wire import PORT_COMMANDER, SETPOINT_FORMAT, WireSetpoint
+from flatmpc.errors import ConfigError
 
 DT = 1 / 25  # RATE_SUPERVISOR (stabilizer_types.h:373)
 S = SupervisorState
 
 
-def _booted() -> Supervisor:
-    sup = Supervisor()
+def _booted(sup: Supervisor | None = None) -> Supervisor:
+    sup = sup or Supervisor()
     for k in range(3):
         sup.update(k * DT, 0.0, False)
     assert sup.state is S.READY_TO_FLY and sup.armed  # auto-arm (supervisor.c:309-314)
@@ -90,6 +91,18 @@ def test_stop_then_silence_locks_but_a_fresh_setpoint_after_the_hysteresis_lands
     assert 2.0 - DT <= entered[S.LANDED] - stop <= 2.0 + DT  # IS_FLYING_HYSTERESIS (supervisor.c:55)
     _run(sup2, t + 2.5, t + 6.0, None, motors_until=stop)  # landing timeout 3 s -> reset -> ready
     assert sup2.state is S.READY_TO_FLY
+
+
+def test_a_shortened_is_flying_hysteresis_lands_that_much_after_the_stop() -> None:
+    """The mock's setting for tests that do not look past the landing (0.2 s, not 2 s)."""
+    sup = _booted(Supervisor(0.2))
+    t = _run(sup, 1.0, 2.0, None, motors_until=99.0)
+    stop = t
+    _run(sup, t, t + 1.0, None, motors_until=stop)
+    entered = dict((s, tt) for tt, s in sup.transitions)
+    assert 0.2 - DT <= entered[S.LANDED] - stop <= 0.2 + DT and not sup.is_flying
+    with pytest.raises(ConfigError, match="is_flying_hysteresis_s"):
+        Supervisor(0.0)
 
 
 def test_emergency_stop_parameter_locks() -> None:

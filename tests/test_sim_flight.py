@@ -8,6 +8,7 @@ good flights in one power cycle: ``test_flight.py`` (``fly_hardware`` on the moc
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,8 @@ from flatmpc.config import Config
 from flatmpc.controller import TubeController
 from flatmpc.reference import circle
 from flatmpc.synthesis import synthesize
+
+from .quick_mock import QUICK_MOCK
 
 pytestmark = pytest.mark.slow
 
@@ -46,7 +49,8 @@ def test_fault_drill_on_a_moving_reference_lands_softly(controller_factory: Any,
     """The drill of ``flatmpc fly --fault`` while the drone flies the circle (every LAND cause from
     a hover: ``test_flight.py``; each drill through the CLI: ``test_cli_fly.py``)."""
     event = "mocap_lost"
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, faults=[parse_fault("mocap-loss@4")])
+    faults = [parse_fault("mocap-loss@4")]
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, faults=faults, settings=QUICK_MOCK)
     assert result.motor_stop is not None
     assert result.motor_stop["z_m"] < TOUCHDOWN_Z_M  # type: ignore[operator]
     assert abs(result.motor_stop["vz_mps"]) < TOUCHDOWN_VZ_MPS  # type: ignore[arg-type]
@@ -89,7 +93,7 @@ def test_a_wrong_thrust_generation_shows_up_as_a_height_offset(
     """The mock flies firmware 2025.09 (0.1125 N per motor, platform_defaults_cf2.h:64), the bridge
     assumes 2025.12.1 (0.12 N): 1 - 0.1125 / 0.12 = 6.25 % less thrust than commanded, about
     0.6 m/s^2 at hover, which the MPC (no integral action) leaves as a steady height offset."""
-    settings = MockSettings(firmware=FirmwareThrust.V2025_09)
+    settings = replace(QUICK_MOCK, firmware=FirmwareThrust.V2025_09)
     result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=settings)
     log = read_flight_log(result.log_path)
     track = log["phase"] == "track"
@@ -102,6 +106,8 @@ def test_vertex_disturbance_reaches_the_plant_and_the_flight_still_tracks(
 ) -> None:
     """w at the corners of W (eq. 29, w_max = 0.02) every ts: the RMS grows from the undisturbed
     0.03 m (measured) but the flight completes."""
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, disturbance="vertex", seed=1)
+    result = fly_in_simulation(
+        controller_factory(), tmp_path, FAST, disturbance="vertex", seed=1, settings=QUICK_MOCK
+    )
     assert result.outcome == "done"
     assert 0.045 < result.rms_norm_m < 0.2  # measured: 0.071 m (0.15 on a machine loaded 3x)

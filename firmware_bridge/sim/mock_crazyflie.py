@@ -48,8 +48,8 @@ from firmware_bridge.sim.crtp_server import (
 from firmware_bridge.sim.onboard_estimate import OnboardEstimate
 from firmware_bridge.sim.power import PERIOD_S as PM_PERIOD_S
 from firmware_bridge.sim.power import PowerManager, PowerState
+from firmware_bridge.sim.supervisor import IS_FLYING_HYSTERESIS_S, Condition, Supervisor, SupervisorState
 from firmware_bridge.sim.supervisor import RATE_HZ as SUPERVISOR_RATE_HZ
-from firmware_bridge.sim.supervisor import Condition, Supervisor, SupervisorState
 from firmware_bridge.wire import (
     CF_MASS_KG,
     EXTPOS_CHANNEL,
@@ -142,6 +142,9 @@ class MockSettings:
         vbat_sag: voltage drop at full thrust, V (the reading sags linearly with thrust).
         garbage_rate_hz: garbage datagrams per second when garbage is on.
         seed: seed of the garbage generator.
+        is_flying_hysteresis_s: the supervisor counts the drone as flying this long after the
+            motors went idle, s (the firmware's 2 s; tests that do not look past the landing
+            shorten it, so that the bridge's close need not wait it out).
     """
 
     x0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -156,6 +159,7 @@ class MockSettings:
     vbat_sag: float = 0.3
     garbage_rate_hz: float = 200.0
     seed: int = 0
+    is_flying_hysteresis_s: float = IS_FLYING_HYSTERESIS_S
 
 
 @dataclass(frozen=True)
@@ -286,7 +290,7 @@ class MockCrazyflie(CrtpServer):
             self._airframe = Airframe(self.settings.x0, self.settings.airframe)
             self._commander = Commander()
             self._onboard = OnboardEstimate()
-            self._supervisor = Supervisor()
+            self._supervisor = Supervisor(self.settings.is_flying_hysteresis_s)
             for k in range(BOOT_SUPERVISOR_STEPS):  # booted: NotInitialized -> ... -> ReadyToFly
                 self._supervisor.update(t - (BOOT_SUPERVISOR_STEPS - k) / SUPERVISOR_RATE_HZ, 0.0, False)
             self._pm = PowerManager(t)

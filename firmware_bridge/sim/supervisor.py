@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from enum import Enum, IntFlag
 
 from firmware_bridge.wire import WATCHDOG_LEVEL_S, WATCHDOG_SHUTDOWN_S, SupervisorInfo
+from flatmpc.errors import ConfigError
 
 RATE_HZ = 25.0
 """``RATE_SUPERVISOR`` = ``RATE_25_HZ`` (``stabilizer_types.h:373``): the update runs every 40 ms."""
@@ -145,9 +146,14 @@ class Supervisor:
     """The supervisor's memory and its 25 Hz update (``supervisorUpdate``, ``supervisor.c:419-440``).
 
     Times are seconds on the caller's clock. Call :meth:`update` every ``1 / RATE_HZ`` s.
+    ``is_flying_hysteresis_s`` is the firmware's :data:`IS_FLYING_HYSTERESIS_S` unless a test
+    that does not examine the time after a landing shortens it.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, is_flying_hysteresis_s: float = IS_FLYING_HYSTERESIS_S) -> None:
+        if not is_flying_hysteresis_s > 0:
+            raise ConfigError(f"is_flying_hysteresis_s must be > 0 s, got {is_flying_hysteresis_s}")
+        self.is_flying_hysteresis_s = is_flying_hysteresis_s
         self.state = SupervisorState.NOT_INITIALIZED
         self.armed = False
         self.emergency_stop = False
@@ -171,7 +177,7 @@ class Supervisor:
             c |= Condition.ARMED
         if motors_over_idle:
             self._latest_thrust_t = t
-        if self._latest_thrust_t is not None and t - self._latest_thrust_t < IS_FLYING_HYSTERESIS_S:
+        if self._latest_thrust_t is not None and t - self._latest_thrust_t < self.is_flying_hysteresis_s:
             c |= Condition.IS_FLYING  # supervisor.c:204-208
         if setpoint_age_s > WATCHDOG_LEVEL_S:  # supervisor.c:339-345
             c |= Condition.COMMANDER_WDT_WARNING
