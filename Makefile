@@ -28,8 +28,8 @@ codegen: $(STAMP) ## generate and compile our C solver (codegen/build/) and CasA
 embedded: $(STAMP) ## float solver + step cross-built for the STM32F405, run in QEMU: codegen/build/cortex-m4/report.json
 	$(PY) -m flatmpc.embedded --out $(BUILD)/cortex-m4
 
-test: $(STAMP) codegen ## run the whole test suite (what CI runs): computing tests in parallel, then the real-time flights
-	$(PY) -m pytest -n 2 -q -m 'not hardware and not realtime'
+test: $(STAMP) codegen ## run the whole test suite (what CI runs): computing tests in parallel (idle workers steal queued ones), then the real-time flights
+	$(PY) -m pytest -n 2 --dist worksteal -q -m 'not hardware and not realtime'
 	$(PY) -m pytest -q -m 'realtime and not hardware'
 
 lint: $(STAMP) ## ruff and mypy
