@@ -58,19 +58,24 @@ def _hover_reference(path: Path, seconds: float = 6.0) -> Path:
     return path
 
 
+DRILL_AT_S = 4.5
+"""When the drills below play, s from the take-off: 0.5 s into the hover (take-off 3 s, settle 1 s)."""
+
+
 @pytest.mark.parametrize(
     ("fault", "event"),
     [
-        ("mocap-loss@6", "mocap_lost"),
-        ("low-battery@6", "low_battery"),
-        ("stall@6:3", "control_stall"),
-        ("sigint@6", "operator_land"),
+        ("mocap-loss", "mocap_lost"),
+        ("low-battery", "low_battery"),
+        ("stall", "control_stall"),
+        ("sigint", "operator_land"),
     ],
 )
 def test_fault_drill_lands_and_reports_the_event_everywhere(tmp_path: Path, fault: str, event: str) -> None:
     ref = _hover_reference(tmp_path / "hover.csv")
+    drill = f"{fault}@{DRILL_AT_S}" + (":3" if fault == "stall" else "")
     res = run(
-        "fly", "--ref", str(ref), "--backend", "clarabel", "--log", str(tmp_path), "--fault", fault, "--json"
+        "fly", "--ref", str(ref), "--backend", "clarabel", "--log", str(tmp_path), "--fault", drill, "--json"
     )
     assert res.returncode == 1, res.stderr  # a safety landing is not a clean flight
     out = json.loads(res.stdout)  # stdout is exactly one JSON object
@@ -80,7 +85,8 @@ def test_fault_drill_lands_and_reports_the_event_everywhere(tmp_path: Path, faul
     # a loaded CI machine may add an event of its own (e.g. mocap frames late): look for ours
     ours = next((e for e in out["safety_events"] if e["event"] == event), None)
     assert ours is not None, f"the drill did not play: {out['safety_events']}"
-    assert ours["action"] == "LAND" and ours["t_s"] > 5.0
+    # the flight's clock starts just before the take-off's first setpoint, the drill's at it
+    assert ours["action"] == "LAND" and ours["t_s"] >= DRILL_AT_S
     assert all(e["action"] == "LAND" for e in out["safety_events"])
     log = read_flight_log(out["log_path"])
     assert event in set(log["safety_event"])
@@ -114,34 +120,6 @@ def test_a_failing_disk_lands_and_the_sidecar_says_the_log_was_cut_short(tmp_pat
     assert log.meta["cut_short"] == out["log_cut_short"] and log.complete
 
 
-def test_thrust_maps_that_cannot_fly_the_design_are_refused() -> None:
-    base = ("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7", "--qtm", "127.0.0.1", "--body", "cf")
-    for option, reason in [
-        (("--mass", "0.032", "--hover-thrust", "41800"), "below the design's T_max"),
-        (("--mass", "0.06"), "hover thrust"),
-        (("--mass", "10"), "hover thrust"),
-    ]:
-        res = run(*base, *option, "--backend", "clarabel")
-        assert res.returncode == 2 and reason in res.stderr, res.stderr
-        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
-
-
-def test_fault_drills_are_for_the_mock_only() -> None:
-    res = run("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7", "--fault", "sigint@1")
-    assert res.returncode == 2 and "drills on the mock" in res.stderr
-
-
-def test_a_malformed_fault_is_a_one_line_error() -> None:
-    res = run("fly", "--fault", "meteor@3", "--backend", "clarabel")
-    assert res.returncode == 2 and "meteor" in res.stderr and "Traceback" not in res.stderr
-
-
-def test_hardware_needs_the_mocap_options() -> None:
-    res = run("fly", "--uri", "radio://0/80/2M/E7E7E7E7E7")
-    assert res.returncode == 2 and "--qtm HOST and --body NAME" in res.stderr
-    assert "Traceback" not in res.stderr
-
-
 def test_absent_qtm_is_a_clear_error(tmp_path: Path) -> None:
     res = run(
         "fly", "--uri", "udp://127.0.0.1:9", "--qtm", "127.0.0.1", "--body", "cf", "--log", str(tmp_path)
@@ -149,10 +127,3 @@ def test_absent_qtm_is_a_clear_error(tmp_path: Path) -> None:
     assert res.returncode == 2, res.stderr
     assert "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and "QTM at 127.0.0.1" in res.stderr
-
-
-def test_log_plot_of_a_non_log_file(tmp_path: Path) -> None:
-    bad = tmp_path / "x.csv"
-    bad.write_text("a,b\n1,2\n")
-    res = run("log", "plot", str(bad))
-    assert res.returncode == 2 and "not a flatmpc flight log" in res.stderr

@@ -29,7 +29,7 @@ from firmware_bridge.flightlog import read_flight_log
 from firmware_bridge.radio import PoseForwarding, RadioConfig
 from firmware_bridge.safety import SafetyConfig
 from firmware_bridge.sim import fly_in_simulation
-from firmware_bridge.sim.mock_crazyflie import MockCrazyflie, MockSettings
+from firmware_bridge.sim.mock_crazyflie import MockCrazyflie, MockSettings, MotorStopCause
 from firmware_bridge.sim.mock_qtm import MockQtmServer
 from flatmpc.command import Command
 from flatmpc.config import Config
@@ -37,6 +37,8 @@ from flatmpc.controller import TubeController
 from flatmpc.reference import Reference, circle
 from flatmpc.status import SolveStatus
 from flatmpc.synthesis import synthesize
+
+from .quick_mock import QUICK_MOCK
 
 pytestmark = pytest.mark.slow
 
@@ -65,7 +67,11 @@ def controller_factory(config: Config) -> Any:
 def test_shortened_ref2_flies_within_the_bound(controller_factory: Any, tmp_path: Path) -> None:
     mocks: list[MockCrazyflie] = []
     result = fly_in_simulation(
-        controller_factory(), tmp_path, FAST, on_ready=lambda flight, mock, qtm: mocks.append(mock)
+        controller_factory(),
+        tmp_path,
+        FAST,
+        settings=QUICK_MOCK,
+        on_ready=lambda flight, mock, qtm: mocks.append(mock),
     )
     assert result.outcome == "done" and result.safety_events == []
     assert result.rms_norm_m < RMS_BOUND_M
@@ -89,6 +95,8 @@ MAX_DESCENT_BOUND = 0.75
 open-loop one holds 0.3 m/s). A free fall from 0.5 m reaches 3.1 m/s."""
 TOUCHDOWN_BOUND = 0.5
 """Stated bound on the true vertical speed at touchdown, m/s."""
+TOUCHDOWN_Z_M = 0.08
+"""The issue's bound on the mock's true height when the motors stop after a landing, m."""
 
 
 def hover(config: Config, z: float, seconds: float = 3.0) -> Reference:
@@ -163,7 +171,7 @@ def test_every_land_cause_is_a_controlled_descent_then_the_stop(
         # preflight takes ~0.5 s; the fault comes about 1 s into the hover
         threading.Timer(0.5 + cfg.takeoff_s + cfg.settle_s + 1.0, fire).start()
 
-    result = fly_in_simulation(controller, tmp_path, cfg, on_ready=on_ready)
+    result = fly_in_simulation(controller, tmp_path, cfg, settings=QUICK_MOCK, on_ready=on_ready)
     mock, flight = seen["mock"], seen["flight"]
     p = seen["profile"].array()
     t, z, vz = p[:, 0], p[:, 1], p[:, 2]
@@ -219,7 +227,7 @@ def test_ctrl_c_during_a_stall_lands_then_a_second_one_stops_within_100_ms(
         threading.Timer(t_fault + 0.05, interrupt, ("first",)).start()
         threading.Timer(t_fault + 0.6, interrupt, ("second",)).start()
 
-    result = fly_in_simulation(controller, tmp_path, cfg, on_ready=on_ready)
+    result = fly_in_simulation(controller, tmp_path, cfg, settings=QUICK_MOCK, on_ready=on_ready)
     flight, mock = seen["flight"], seen["mock"]
     events = {e["event"]: e for e in result.safety_events}
     assert events["operator_land"]["t_s"] + flight._t0 - seen["first"][0] < 0.1
@@ -251,7 +259,7 @@ def test_the_stream_watchdog_descends_when_the_main_thread_is_blocked(
         seen["block_at"] = time.monotonic() + 0.5 + cfg.takeoff_s + cfg.settle_s + 1.0
         flight._observe = blocked  # type: ignore[method-assign]
 
-    fly_in_simulation(controller, tmp_path, cfg, on_ready=on_ready)
+    fly_in_simulation(controller, tmp_path, cfg, settings=QUICK_MOCK, on_ready=on_ready)
     mock, link = seen["mock"], seen["flight"].link
     assert link.plan_reason == "watchdog"
     ts = controller.design.ts
@@ -282,7 +290,7 @@ def test_a_second_signal_stops_the_motors_within_100_ms(
         threading.Timer(2.8, interrupt).start()
         threading.Timer(3.0, interrupt).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     assert result.outcome == "stopped"
     assert [e["event"] for e in result.safety_events] == ["operator_land", "operator_stop"]
     assert sig.name in result.safety_events[1]["reason"]
@@ -308,7 +316,7 @@ def test_a_large_geofence_breach_stops_the_motors(controller_factory: Any, tmp_p
 
         threading.Timer(2.8, push).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     event = result.safety_events[0]
     assert event["event"] == "flyaway" and event["action"] == "STOP"
     assert result.outcome == "stopped"
@@ -330,7 +338,7 @@ def test_mute_drone_in_flight_is_a_radio_error(controller_factory: Any, tmp_path
 
         threading.Timer(2.8, mute).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     # a loaded machine may add a LAND of its own first (a late mocap frame); the STOP is the radio's
     event = next(e for e in result.safety_events if e["action"] == "STOP")
     assert event["event"] == "radio_error" and "no telemetry" in event["reason"]
@@ -356,7 +364,7 @@ def test_garbage_from_radio_and_qtm_does_not_crash_the_flight(
 
         threading.Timer(2.5, qtm_garbage).start()
 
-    result = fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+    result = fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     assert result.outcome == "done"
     assert result.rms_norm_m < RMS_BOUND_M
 
@@ -372,7 +380,7 @@ def test_low_battery_fails_the_preflight_and_never_spins_the_motors(
         time.sleep(0.3)  # a log period
 
     with pytest.raises(FlightError, match="battery"):
-        fly_in_simulation(controller_factory(), tmp_path, FAST, on_ready=on_ready)
+        fly_in_simulation(controller_factory(), tmp_path, FAST, settings=QUICK_MOCK, on_ready=on_ready)
     assert all(s.wire.thrust == 0 for s in mocks[0].received()[0])
 
 
@@ -382,7 +390,7 @@ def test_hardware_path_flies_twice_in_one_power_cycle(
     """``fly_hardware`` only needs a URI and a QTM address: point it at the mocks, fly twice.
 
     Each flight ends with the stop and notify-setpoint-stop, so the running mock's supervisor
-    does not lock and the second flight's pre-flight passes and it tracks too.
+    does not lock and the second flight's pre-flight passes, it tracks and touches down too.
     """
     controller = TubeController(controller_factory().design, hover(config, 0.5, 2.0), backend="clarabel")
     start = controller.reference.x_ref[0]
@@ -403,6 +411,9 @@ def test_hardware_path_flies_twice_in_one_power_cycle(
             results = [first, second]
     for result in results:
         assert result.outcome == "done" and result.rms_norm_m < RMS_BOUND_M
+    # the mock's own record: each flight's motors stopped by the stop setpoint, on the floor
+    assert [s.cause for s in mock.motor_stops] == [MotorStopCause.STOP_SETPOINT] * 2
+    assert all(s.z < TOUCHDOWN_Z_M and abs(s.vz) < TOUCHDOWN_BOUND for s in mock.motor_stops)
     assert results[0].log_path != results[1].log_path
     meta = read_flight_log(results[1].log_path).meta
     assert meta["uris"]["radio"] == mock.uri and meta["simulated"] is False
