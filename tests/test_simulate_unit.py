@@ -9,6 +9,7 @@ own plans, footnote 1's RMS on a hand-computed case, and the pooled Monte Carlo 
 from __future__ import annotations
 
 import itertools
+import multiprocessing.context
 import signal
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,7 +21,7 @@ from numpy.typing import ArrayLike
 from flatmpc.config import merge
 from flatmpc.controller import TubeController
 from flatmpc.flatness import discrete_model, phi_psi
-from flatmpc.mpc import MpcSolution
+from flatmpc.mpc import MpcSolution, build_condensed
 from flatmpc.reference import Reference
 from flatmpc.simulate import (
     ConstantYaw,
@@ -35,6 +36,7 @@ from flatmpc.simulate import (
     summarize,
 )
 from flatmpc.solvers import MpcBackend
+from flatmpc.solvers.library import resolve_library
 from flatmpc.status import SolveStatus
 from flatmpc.synthesis import TubeDesign, synthesize
 from flatmpc.tube import W_TOL
@@ -359,6 +361,29 @@ def test_monte_carlo_passes_an_explicit_library_on(design: TubeDesign, tmp_path)
         monte_carlo(
             design, line_reference(3), 1, processes=1, progress=False, library=tmp_path / "nothing-here"
         )
+
+
+def test_pool_workers_get_the_explicit_library(design: TubeDesign, tmp_path: Any, monkeypatch: Any) -> None:
+    """With ``processes > 1`` the pool is started with the caller's ``library``, not one found for it.
+
+    The library is the design's own solver under another name (a symlink), so the workers load
+    it whichever path they get and cannot fail (a pool whose initializer raises restarts its
+    workers for ever); the standard library's ``Pool`` is spied on, and left to do its work.
+    """
+    mine = tmp_path / "my-solver"
+    mine.symlink_to(resolve_library(build_condensed(design)).resolve())
+    started: list[tuple[Any, ...]] = []
+    real_pool = multiprocessing.context.ForkContext.Pool
+
+    def spy(self: Any, processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:
+        started.append(initargs)
+        return real_pool(self, processes, initializer, initargs)
+
+    monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", spy)
+    ref = line_reference(3)
+    got = monte_carlo(design, ref, 2, processes=2, progress=False, library=mine)
+    assert [args[-1] for args in started] == [str(mine)]
+    assert _without_times(got) == _without_times(_direct("tube", design, ref, range(2)))
 
 
 def test_monte_carlo_shows_progress_when_asked_or_on_a_terminal(

@@ -10,7 +10,7 @@ change behaviour) are counted as ``equivalent``; every other survivor is listed.
 Writes ``build/mutation.json``::
 
     {"modules": {path: {"killed", "survived", "timeout", "equivalent", "no_tests", "score",
-                        "survivors": [name, ...]}}, "seconds": float}
+                        "survivors": [name, ...], "seconds": float}}, "seconds": float}
 
 ``score`` is killed / (killed + survived); a mutant that no test runs ("no tests") counts as
 survived. Not part of CI (about 10-20 minutes on 2 cores); run it after changing a listed module
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -54,6 +55,14 @@ def _copy_tree(dest: Path) -> None:
         shutil.copytree(build, dest / "codegen" / "build")
 
 
+TIMEOUT_MULTIPLIER = 4.0
+"""A mutant's wall-clock limit is ``(t + TIMEOUT_CONSTANT) * TIMEOUT_MULTIPLIER`` seconds, ``t`` the
+time its tests took on the unmutated code (mutmut's default multiplier, 15, let a mutant that
+makes a landing wait for ever hold a worker for minutes)."""
+TIMEOUT_CONSTANT = 3.0
+"""Seconds added to ``t`` above: room for a loaded machine on a mutant whose tests take 0.1 s."""
+
+
 def _configure(work: Path, module: str, tests: list[str]) -> None:
     text = (work / "pyproject.toml").read_text()
     text += (
@@ -61,7 +70,10 @@ def _configure(work: Path, module: str, tests: list[str]) -> None:
         'source_paths = ["flatmpc", "firmware_bridge"]\n'
         f"only_mutate = {json.dumps([module])}\n"
         f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n"
-        'pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-q", "-m", "not slow"]\n'
+        'pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-p", "heap_freeze", '
+        '"-q", "-m", "not slow"]\n'
+        f"timeout_multiplier = {TIMEOUT_MULTIPLIER}\n"
+        f"timeout_constant = {TIMEOUT_CONSTANT}\n"
     )
     (work / "pyproject.toml").write_text(text)
 
@@ -85,7 +97,9 @@ def run_target(
         dotted = module.removesuffix(".py").replace("/", ".")
         patterns = [f"{dotted}.*{fn}__mutmut_*" for fn in target.get("functions", [])]
         cmd = [str(mutmut), "run", "--max-children", str(jobs), *patterns]
-        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+        plugin_path = os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))
+        env = os.environ | {"PYTHONPATH": plugin_path}  # for -p heap_freeze
+        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env=env)
         meta_path = work / "mutants" / f"{module}.meta"
         if not meta_path.exists():
             sys.exit(f"mutation: mutmut failed on {module}: {proc.stderr.strip().splitlines()[-1:]}")
@@ -141,11 +155,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         t0 = time.monotonic()
         result = run_target(target, equivalents, mutmut, args.jobs)
+        result["seconds"] = round(time.monotonic() - t0, 1)
         report["modules"][target["module"]] = result
         print(
             f"{target['module']}: killed {result['killed']}, survived {result['survived']}, "
             f"timeout {result['timeout']}, equivalent {result['equivalent']}, score {result['score']} "
-            f"({time.monotonic() - t0:.0f} s)"
+            f"({result['seconds']:.0f} s)"
         )
         for line in result["survivors"]:
             print(f"  survived: {line}")
