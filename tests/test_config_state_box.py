@@ -67,7 +67,8 @@ def test_a_lower_bound_just_below_its_upper_is_accepted(axis: int) -> None:
 
 @pytest.mark.parametrize("value", [1.0, BOX[:5], [*BOX, 3.0], "box", {"x": 1.0}])
 def test_anything_but_six_bounds_is_refused(value: object) -> None:
-    with pytest.raises(ConfigError, match=r"tuning.state_box = .*: expected \[x_lo, x_hi, y_lo, y_hi, z_lo, z_hi\]"):
+    expected = r"tuning.state_box = .*: expected \[x_lo, x_hi, y_lo, y_hi, z_lo, z_hi\] \(m\)"
+    with pytest.raises(ConfigError, match=expected):
         boxed(value)
 
 
