@@ -43,10 +43,19 @@ def test_any_one_side_may_be_open(side: int) -> None:
     assert boxed(box) == tuple(box)
 
 
+def refusal(value: object) -> str:
+    """The one line a refused box gives (it names the key and the value as written)."""
+    with pytest.raises(ConfigError) as info:
+        boxed(value)
+    return str(info.value)
+
+
 def test_one_finite_bound_is_enough_and_none_is_refused() -> None:
     assert boxed([-INF, INF, -INF, INF, 0.0, INF]) == (-INF, INF, -INF, INF, 0.0, INF)
-    with pytest.raises(ConfigError, match="at least one bound must be finite"):
-        boxed([-INF, INF] * 3)
+    open_box = [-INF, INF] * 3
+    assert refusal(open_box) == (
+        f"tuning.state_box = {open_box!r} is out of range: at least one bound must be finite"
+    )
 
 
 @pytest.mark.parametrize("axis", range(3))
@@ -54,8 +63,7 @@ def test_one_finite_bound_is_enough_and_none_is_refused() -> None:
 def test_each_lower_bound_must_be_strictly_below_its_upper(axis: int, upper_minus_lower: float) -> None:
     box = list(BOX)
     box[2 * axis + 1] = box[2 * axis] + upper_minus_lower
-    with pytest.raises(ConfigError, match=r"tuning.state_box = .* is out of range: each lower bound below"):
-        boxed(box)
+    assert refusal(box) == f"tuning.state_box = {box!r} is out of range: each lower bound below its upper"
 
 
 @pytest.mark.parametrize("axis", range(3))
