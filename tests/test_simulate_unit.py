@@ -316,13 +316,36 @@ def _without_times(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if not k.startswith("solve_us")}
 
 
+POOL_DEADLINE_S = 15.0
+"""The Monte Carlo runs here take well under a second. A pool whose workers cannot start (their
+initializer raises) restarts them for ever, so past this time a run is failed, not waited for."""
+
+
+def bounded_monte_carlo(*args: Any, **kwargs: Any) -> dict[str, Any]:
+    """:func:`monte_carlo`, interrupted after :data:`POOL_DEADLINE_S` like Ctrl-C (it then
+    terminates its pool) and failed."""
+
+    def expire(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, POOL_DEADLINE_S)
+    try:
+        return monte_carlo(*args, **kwargs)
+    except KeyboardInterrupt as exc:
+        pytest.fail(f"monte_carlo did not finish in {POOL_DEADLINE_S} s ({exc})")
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 @pytest.mark.parametrize("kind", ["tube", "pd"])
 def test_monte_carlo_is_the_summary_of_its_seeded_episodes(design: TubeDesign, kind: str) -> None:
     from flatmpc.baselines import make_controller
 
     ref = line_reference(6)
     options = {"disturbance": "vertex", "disturbance_scale": 1.5}
-    got = monte_carlo(
+    got = bounded_monte_carlo(
         design, ref, 3, seed=11, backend="clarabel", processes=1, progress=False, controller=kind, **options
     )
     ctrl = make_controller(kind, design, ref, backend="clarabel")
@@ -341,7 +364,7 @@ def _direct(kind: str, design: TubeDesign, ref: Reference, seeds: range, **optio
 def test_monte_carlo_by_default_flies_the_tube_controller_on_the_generated_solver(design: TubeDesign) -> None:
     """Defaults: seeds from 0, ``codegen``, ``tube``, one process per run up to the cores."""
     ref = line_reference(5)
-    got = monte_carlo(design, ref, 2, progress=False, disturbance="uniform")
+    got = bounded_monte_carlo(design, ref, 2, progress=False, disturbance="uniform")
     assert _without_times(got) == _without_times(
         _direct("tube", design, ref, range(2), disturbance="uniform")
     )
@@ -349,7 +372,7 @@ def test_monte_carlo_by_default_flies_the_tube_controller_on_the_generated_solve
 
 def test_monte_carlo_in_processes_builds_the_nominal_designs_solver(design: TubeDesign) -> None:
     ref = line_reference(5)
-    got = monte_carlo(
+    got = bounded_monte_carlo(
         design, ref, 2, seed=3, processes=2, progress=False, controller="nominal", disturbance="vertex"
     )
     want = _direct("nominal", design, ref, range(3, 5), disturbance="vertex")
@@ -358,7 +381,7 @@ def test_monte_carlo_in_processes_builds_the_nominal_designs_solver(design: Tube
 
 def test_monte_carlo_passes_an_explicit_library_on(design: TubeDesign, tmp_path) -> None:
     with pytest.raises(Exception, match="nothing-here"):
-        monte_carlo(
+        bounded_monte_carlo(
             design, line_reference(3), 1, processes=1, progress=False, library=tmp_path / "nothing-here"
         )
 
@@ -381,7 +404,7 @@ def test_pool_workers_get_the_explicit_library(design: TubeDesign, tmp_path: Any
 
     monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", spy)
     ref = line_reference(3)
-    got = monte_carlo(design, ref, 2, processes=2, progress=False, library=mine)
+    got = bounded_monte_carlo(design, ref, 2, processes=2, progress=False, library=mine)
     assert [args[-1] for args in started] == [str(mine)]
     assert _without_times(got) == _without_times(_direct("tube", design, ref, range(2)))
 
@@ -391,7 +414,7 @@ def test_monte_carlo_shows_progress_when_asked_or_on_a_terminal(
 ) -> None:
     ref = line_reference(3)
     for progress, shown in ((True, True), (False, False), (None, False)):  # None: stderr is no tty here
-        monte_carlo(design, ref, 1, processes=1, backend="clarabel", progress=progress)
+        bounded_monte_carlo(design, ref, 1, processes=1, backend="clarabel", progress=progress)
         assert ("line: episodes" in capsys.readouterr().err) == shown
 
 
@@ -420,7 +443,7 @@ def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
 @pytest.mark.parametrize("runs", [0, -1, 1.5, True, "3"])
 def test_monte_carlo_wants_a_positive_integer_number_of_runs(design: TubeDesign, runs: Any) -> None:
     with pytest.raises(ValueError) as info:
-        monte_carlo(design, line_reference(3), runs, processes=1, progress=False)
+        bounded_monte_carlo(design, line_reference(3), runs, processes=1, progress=False)
     assert str(info.value) == f"runs = {runs!r}: expected a positive integer"
 
 
@@ -428,7 +451,7 @@ def test_one_run_is_flown_in_this_process_by_default(design: TubeDesign) -> None
     """``processes`` defaults to ``min(runs, cores)``: a single run needs no pool."""
     _worker.clear()
     ref = line_reference(3)
-    monte_carlo(design, ref, 1, backend="clarabel", progress=False, controller="pd")
+    bounded_monte_carlo(design, ref, 1, backend="clarabel", progress=False, controller="pd")
     assert _worker["controller"].reference is ref
 
 
@@ -449,7 +472,7 @@ def test_progress_shows_on_a_terminal_by_default(
     import sys
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
-    monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
+    bounded_monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
     assert "line: episodes" in capsys.readouterr().err
 
 
