@@ -9,7 +9,9 @@ own plans, footnote 1's RMS on a hand-computed case, and the pooled Monte Carlo 
 from __future__ import annotations
 
 import itertools
+import multiprocessing
 import multiprocessing.context
+import re
 import signal
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +20,7 @@ import numpy as np
 import pytest
 from numpy.typing import ArrayLike
 
+from flatmpc.baselines import nominal_design
 from flatmpc.config import merge
 from flatmpc.controller import TubeController
 from flatmpc.flatness import discrete_model, phi_psi
@@ -316,7 +319,7 @@ def _without_times(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if not k.startswith("solve_us")}
 
 
-POOL_DEADLINE_S = 15.0
+POOL_DEADLINE_S = 10.0
 """The Monte Carlo runs here take well under a second. A pool whose workers cannot start (their
 initializer raises) restarts them for ever, so past this time a run is failed, not waited for."""
 
@@ -370,13 +373,33 @@ def test_monte_carlo_by_default_flies_the_tube_controller_on_the_generated_solve
     )
 
 
-def test_monte_carlo_in_processes_builds_the_nominal_designs_solver(design: TubeDesign) -> None:
+@pytest.fixture
+def pool_starts(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, str | None]]:
+    """``(processes, library)`` of each fork pool started: the standard library's ``Pool`` is spied
+    on and left to do its work (a pool whose initializer raises restarts its workers for ever, so
+    what a worker gets is read here, not provoked into failing)."""
+    started: list[tuple[int, str | None]] = []
+    real_pool = multiprocessing.context.ForkContext.Pool
+
+    def spy(self: Any, processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:
+        started.append((processes, initargs[-1]))
+        return real_pool(self, processes, initializer, initargs)
+
+    monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", spy)
+    return started
+
+
+def test_monte_carlo_in_processes_builds_the_nominal_designs_solver(
+    design: TubeDesign, pool_starts: list[tuple[int, str | None]]
+) -> None:
+    """Built once in this process, for the design the controller flies, and handed to the pool."""
     ref = line_reference(5)
     got = bounded_monte_carlo(
         design, ref, 2, seed=3, processes=2, progress=False, controller="nominal", disturbance="vertex"
     )
     want = _direct("nominal", design, ref, range(3, 5), disturbance="vertex")
     assert _without_times(got) == _without_times(want) and got["tube_violations"] is None
+    assert pool_starts == [(2, str(resolve_library(build_condensed(nominal_design(design)))))]
 
 
 def test_monte_carlo_passes_an_explicit_library_on(design: TubeDesign, tmp_path) -> None:
@@ -386,26 +409,19 @@ def test_monte_carlo_passes_an_explicit_library_on(design: TubeDesign, tmp_path)
         )
 
 
-def test_pool_workers_get_the_explicit_library(design: TubeDesign, tmp_path: Any, monkeypatch: Any) -> None:
+def test_pool_workers_get_the_explicit_library(
+    design: TubeDesign, tmp_path: Any, pool_starts: list[tuple[int, str | None]]
+) -> None:
     """With ``processes > 1`` the pool is started with the caller's ``library``, not one found for it.
 
     The library is the design's own solver under another name (a symlink), so the workers load
-    it whichever path they get and cannot fail (a pool whose initializer raises restarts its
-    workers for ever); the standard library's ``Pool`` is spied on, and left to do its work.
+    it whichever path they get.
     """
     mine = tmp_path / "my-solver"
     mine.symlink_to(resolve_library(build_condensed(design)).resolve())
-    started: list[tuple[Any, ...]] = []
-    real_pool = multiprocessing.context.ForkContext.Pool
-
-    def spy(self: Any, processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:
-        started.append(initargs)
-        return real_pool(self, processes, initializer, initargs)
-
-    monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", spy)
     ref = line_reference(3)
     got = bounded_monte_carlo(design, ref, 2, processes=2, progress=False, library=mine)
-    assert [args[-1] for args in started] == [str(mine)]
+    assert pool_starts == [(2, str(mine))]  # the processes asked for, the library given
     assert _without_times(got) == _without_times(_direct("tube", design, ref, range(2)))
 
 
@@ -428,6 +444,25 @@ def test_an_interrupted_monte_carlo_summarizes_what_finished() -> None:
         "solver failures 6, floor crashes 1"
     )
     assert "tube violations n/a," in _partial([_metrics(0.01, None, False, 0, 3, [1.0])], 2)
+
+
+def test_ctrl_c_terminates_the_pool_and_says_what_finished(design: TubeDesign) -> None:
+    """Ctrl-C (here a timer) during a run in processes: the pool is terminated at once, no worker
+    is left, and the KeyboardInterrupt carries :func:`_partial`'s line on the runs asked for."""
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 1.0, 1.0)  # again each second, should the pool not stop
+    try:
+        with pytest.raises(KeyboardInterrupt) as info:
+            monte_carlo(design, line_reference(8), 10_000, processes=2, backend="clarabel", progress=False)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert re.fullmatch(r"\d+ of 10000 episodes finished(: RMS error .* floor crashes 0)?", str(info.value))
+    assert not multiprocessing.active_children()
 
 
 def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
