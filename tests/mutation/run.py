@@ -4,13 +4,21 @@ For each target of ``targets.toml`` (a module, the fast tests that exercise it a
 the functions to mutate), the tracked and untracked-but-not-ignored files of the working tree
 are copied into a scratch folder together with the built solver (``codegen/build``), mutmut 3 is
 configured there to mutate only that module and to run only those tests, and its verdicts are
-collected. Survivors listed in ``equivalent.toml`` (one line of reason each: the mutant cannot
+collected. mutmut runs each mutant against only those of the tests that called the mutated function
+on the unmutated code (its stats run), stopping at the first failure, in a child forked from one
+process that has imported everything (``heap_freeze`` keeps the children's garbage collections off
+the inherited heap); a mutant that runs past ``(t + TIMEOUT_CONSTANT) * TIMEOUT_MULTIPLIER``
+(``t``: its tests' time) is a timeout. Survivors listed in ``equivalent.toml`` (one line of reason each: the mutant cannot
 change behaviour) are counted as ``equivalent``; every other survivor is listed.
 
 Writes ``build/mutation.json``::
 
     {"modules": {path: {"killed", "survived", "timeout", "equivalent", "no_tests", "score",
-                        "survivors": [name, ...], "seconds": float}}, "seconds": float}
+                        "survivors": [name, ...], "seconds": float, "generate_s": float,
+                        "mutants_per_s": float}}, "seconds": float}
+
+``seconds`` of a module include mutmut's generation of its mutants (``generate_s``, the whole
+file however few functions are listed) and its stats and clean runs of the tests.
 
 ``score`` is killed / (killed + survived); a mutant that no test runs ("no tests") counts as
 survived. Not part of CI (about 10-20 minutes on 2 cores); run it after changing a listed module
@@ -23,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -100,6 +109,8 @@ def run_target(
         plugin_path = os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))
         env = os.environ | {"PYTHONPATH": plugin_path}  # for -p heap_freeze
         proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env=env)
+        generated = re.search(r"done in (\d+)ms", proc.stdout)  # mutmut's mutant generation
+        rate = re.search(r"([\d.]+) mutations/second", proc.stdout)
         meta_path = work / "mutants" / f"{module}.meta"
         if not meta_path.exists():
             sys.exit(f"mutation: mutmut failed on {module}: {proc.stderr.strip().splitlines()[-1:]}")
@@ -132,6 +143,8 @@ def run_target(
         "score": round(counts["killed"] / denominator, 4) if denominator else None,
         "survivors": survivors,
         "stale_equivalents": stale,
+        "generate_s": round(int(generated.group(1)) / 1000, 1) if generated else None,
+        "mutants_per_s": float(rate.group(1)) if rate else None,
     }
 
 
