@@ -9,6 +9,9 @@ own plans, footnote 1's RMS on a hand-computed case, and the pooled Monte Carlo 
 from __future__ import annotations
 
 import itertools
+import multiprocessing
+import multiprocessing.context
+import re
 import signal
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,10 +20,11 @@ import numpy as np
 import pytest
 from numpy.typing import ArrayLike
 
+from flatmpc.baselines import nominal_design
 from flatmpc.config import merge
 from flatmpc.controller import TubeController
 from flatmpc.flatness import discrete_model, phi_psi
-from flatmpc.mpc import MpcSolution
+from flatmpc.mpc import MpcSolution, build_condensed
 from flatmpc.reference import Reference
 from flatmpc.simulate import (
     ConstantYaw,
@@ -35,6 +39,7 @@ from flatmpc.simulate import (
     summarize,
 )
 from flatmpc.solvers import MpcBackend
+from flatmpc.solvers.library import resolve_library
 from flatmpc.status import SolveStatus
 from flatmpc.synthesis import TubeDesign, synthesize
 from flatmpc.tube import W_TOL
@@ -314,13 +319,36 @@ def _without_times(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in summary.items() if not k.startswith("solve_us")}
 
 
+POOL_DEADLINE_S = 10.0
+"""The Monte Carlo runs here take well under a second. A pool whose workers cannot start (their
+initializer raises) restarts them for ever, so past this time a run is failed, not waited for."""
+
+
+def bounded_monte_carlo(*args: Any, **kwargs: Any) -> dict[str, Any]:
+    """:func:`monte_carlo`, interrupted after :data:`POOL_DEADLINE_S` like Ctrl-C (it then
+    terminates its pool) and failed."""
+
+    def expire(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, POOL_DEADLINE_S)
+    try:
+        return monte_carlo(*args, **kwargs)
+    except KeyboardInterrupt as exc:
+        pytest.fail(f"monte_carlo did not finish in {POOL_DEADLINE_S} s ({exc})")
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 @pytest.mark.parametrize("kind", ["tube", "pd"])
 def test_monte_carlo_is_the_summary_of_its_seeded_episodes(design: TubeDesign, kind: str) -> None:
     from flatmpc.baselines import make_controller
 
     ref = line_reference(6)
     options = {"disturbance": "vertex", "disturbance_scale": 1.5}
-    got = monte_carlo(
+    got = bounded_monte_carlo(
         design, ref, 3, seed=11, backend="clarabel", processes=1, progress=False, controller=kind, **options
     )
     ctrl = make_controller(kind, design, ref, backend="clarabel")
@@ -339,26 +367,62 @@ def _direct(kind: str, design: TubeDesign, ref: Reference, seeds: range, **optio
 def test_monte_carlo_by_default_flies_the_tube_controller_on_the_generated_solver(design: TubeDesign) -> None:
     """Defaults: seeds from 0, ``codegen``, ``tube``, one process per run up to the cores."""
     ref = line_reference(5)
-    got = monte_carlo(design, ref, 2, progress=False, disturbance="uniform")
+    got = bounded_monte_carlo(design, ref, 2, progress=False, disturbance="uniform")
     assert _without_times(got) == _without_times(
         _direct("tube", design, ref, range(2), disturbance="uniform")
     )
 
 
-def test_monte_carlo_in_processes_builds_the_nominal_designs_solver(design: TubeDesign) -> None:
+@pytest.fixture
+def pool_starts(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, str | None]]:
+    """``(processes, library)`` of each fork pool started: the standard library's ``Pool`` is spied
+    on and left to do its work (a pool whose initializer raises restarts its workers for ever, so
+    what a worker gets is read here, not provoked into failing)."""
+    started: list[tuple[int, str | None]] = []
+    real_pool = multiprocessing.context.ForkContext.Pool
+
+    def spy(self: Any, processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:
+        started.append((processes, initargs[-1]))
+        return real_pool(self, processes, initializer, initargs)
+
+    monkeypatch.setattr(multiprocessing.context.ForkContext, "Pool", spy)
+    return started
+
+
+def test_monte_carlo_in_processes_builds_the_nominal_designs_solver(
+    design: TubeDesign, pool_starts: list[tuple[int, str | None]]
+) -> None:
+    """Built once in this process, for the design the controller flies, and handed to the pool."""
     ref = line_reference(5)
-    got = monte_carlo(
+    got = bounded_monte_carlo(
         design, ref, 2, seed=3, processes=2, progress=False, controller="nominal", disturbance="vertex"
     )
     want = _direct("nominal", design, ref, range(3, 5), disturbance="vertex")
     assert _without_times(got) == _without_times(want) and got["tube_violations"] is None
+    assert pool_starts == [(2, str(resolve_library(build_condensed(nominal_design(design)))))]
 
 
 def test_monte_carlo_passes_an_explicit_library_on(design: TubeDesign, tmp_path) -> None:
     with pytest.raises(Exception, match="nothing-here"):
-        monte_carlo(
+        bounded_monte_carlo(
             design, line_reference(3), 1, processes=1, progress=False, library=tmp_path / "nothing-here"
         )
+
+
+def test_pool_workers_get_the_explicit_library(
+    design: TubeDesign, tmp_path: Any, pool_starts: list[tuple[int, str | None]]
+) -> None:
+    """With ``processes > 1`` the pool is started with the caller's ``library``, not one found for it.
+
+    The library is the design's own solver under another name (a symlink), so the workers load
+    it whichever path they get.
+    """
+    mine = tmp_path / "my-solver"
+    mine.symlink_to(resolve_library(build_condensed(design)).resolve())
+    ref = line_reference(3)
+    got = bounded_monte_carlo(design, ref, 2, processes=2, progress=False, library=mine)
+    assert pool_starts == [(2, str(mine))]  # the processes asked for, the library given
+    assert _without_times(got) == _without_times(_direct("tube", design, ref, range(2)))
 
 
 def test_monte_carlo_shows_progress_when_asked_or_on_a_terminal(
@@ -366,7 +430,7 @@ def test_monte_carlo_shows_progress_when_asked_or_on_a_terminal(
 ) -> None:
     ref = line_reference(3)
     for progress, shown in ((True, True), (False, False), (None, False)):  # None: stderr is no tty here
-        monte_carlo(design, ref, 1, processes=1, backend="clarabel", progress=progress)
+        bounded_monte_carlo(design, ref, 1, processes=1, backend="clarabel", progress=progress)
         assert ("line: episodes" in capsys.readouterr().err) == shown
 
 
@@ -382,6 +446,25 @@ def test_an_interrupted_monte_carlo_summarizes_what_finished() -> None:
     assert "tube violations n/a," in _partial([_metrics(0.01, None, False, 0, 3, [1.0])], 2)
 
 
+def test_ctrl_c_terminates_the_pool_and_says_what_finished(design: TubeDesign) -> None:
+    """Ctrl-C (here a timer) during a run in processes: the pool is terminated at once, no worker
+    is left, and the KeyboardInterrupt carries :func:`_partial`'s line on the runs asked for."""
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 1.0, 1.0)  # again each second, should the pool not stop
+    try:
+        with pytest.raises(KeyboardInterrupt) as info:
+            monte_carlo(design, line_reference(8), 10_000, processes=2, backend="clarabel", progress=False)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert re.fullmatch(r"\d+ of 10000 episodes finished(: RMS error .* floor crashes 0)?", str(info.value))
+    assert not multiprocessing.active_children()
+
+
 def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
     previous = signal.getsignal(signal.SIGINT)
     try:
@@ -395,7 +478,7 @@ def test_a_pool_worker_leaves_ctrl_c_to_the_parent(design: TubeDesign) -> None:
 @pytest.mark.parametrize("runs", [0, -1, 1.5, True, "3"])
 def test_monte_carlo_wants_a_positive_integer_number_of_runs(design: TubeDesign, runs: Any) -> None:
     with pytest.raises(ValueError) as info:
-        monte_carlo(design, line_reference(3), runs, processes=1, progress=False)
+        bounded_monte_carlo(design, line_reference(3), runs, processes=1, progress=False)
     assert str(info.value) == f"runs = {runs!r}: expected a positive integer"
 
 
@@ -403,7 +486,7 @@ def test_one_run_is_flown_in_this_process_by_default(design: TubeDesign) -> None
     """``processes`` defaults to ``min(runs, cores)``: a single run needs no pool."""
     _worker.clear()
     ref = line_reference(3)
-    monte_carlo(design, ref, 1, backend="clarabel", progress=False, controller="pd")
+    bounded_monte_carlo(design, ref, 1, backend="clarabel", progress=False, controller="pd")
     assert _worker["controller"].reference is ref
 
 
@@ -424,7 +507,7 @@ def test_progress_shows_on_a_terminal_by_default(
     import sys
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
-    monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
+    bounded_monte_carlo(design, line_reference(3), 1, processes=1, backend="clarabel")
     assert "line: episodes" in capsys.readouterr().err
 
 

@@ -4,13 +4,21 @@ For each target of ``targets.toml`` (a module, the fast tests that exercise it a
 the functions to mutate), the tracked and untracked-but-not-ignored files of the working tree
 are copied into a scratch folder together with the built solver (``codegen/build``), mutmut 3 is
 configured there to mutate only that module and to run only those tests, and its verdicts are
-collected. Survivors listed in ``equivalent.toml`` (one line of reason each: the mutant cannot
+collected. mutmut runs each mutant against only those of the tests that called the mutated function
+on the unmutated code (its stats run), stopping at the first failure, in a child forked from one
+process that has imported everything (``heap_freeze`` keeps the children's garbage collections off
+the inherited heap); a mutant that runs past ``(t + TIMEOUT_CONSTANT) * TIMEOUT_MULTIPLIER``
+(``t``: its tests' time) is a timeout. Survivors listed in ``equivalent.toml`` (one line of reason each: the mutant cannot
 change behaviour) are counted as ``equivalent``; every other survivor is listed.
 
 Writes ``build/mutation.json``::
 
     {"modules": {path: {"killed", "survived", "timeout", "equivalent", "no_tests", "score",
-                        "survivors": [name, ...]}}, "seconds": float}
+                        "survivors": [name, ...], "seconds": float, "generate_s": float,
+                        "mutants_per_s": float}}, "seconds": float}
+
+``seconds`` of a module include mutmut's generation of its mutants (``generate_s``, the whole
+file however few functions are listed) and its stats and clean runs of the tests.
 
 ``score`` is killed / (killed + survived); a mutant that no test runs ("no tests") counts as
 survived. Not part of CI (about 10-20 minutes on 2 cores); run it after changing a listed module
@@ -22,6 +30,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import shutil
 import subprocess
 import sys
@@ -54,6 +64,14 @@ def _copy_tree(dest: Path) -> None:
         shutil.copytree(build, dest / "codegen" / "build")
 
 
+TIMEOUT_MULTIPLIER = 4.0
+"""A mutant's wall-clock limit is ``(t + TIMEOUT_CONSTANT) * TIMEOUT_MULTIPLIER`` seconds, ``t`` the
+time its tests took on the unmutated code (mutmut's default multiplier, 15, let a mutant that
+makes a landing wait for ever hold a worker for minutes)."""
+TIMEOUT_CONSTANT = 3.0
+"""Seconds added to ``t`` above: room for a loaded machine on a mutant whose tests take 0.1 s."""
+
+
 def _configure(work: Path, module: str, tests: list[str]) -> None:
     text = (work / "pyproject.toml").read_text()
     text += (
@@ -61,7 +79,10 @@ def _configure(work: Path, module: str, tests: list[str]) -> None:
         'source_paths = ["flatmpc", "firmware_bridge"]\n'
         f"only_mutate = {json.dumps([module])}\n"
         f"pytest_add_cli_args_test_selection = {json.dumps(tests)}\n"
-        'pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-q", "-m", "not slow"]\n'
+        'pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-p", "heap_freeze", '
+        '"-q", "-m", "not slow"]\n'
+        f"timeout_multiplier = {TIMEOUT_MULTIPLIER}\n"
+        f"timeout_constant = {TIMEOUT_CONSTANT}\n"
     )
     (work / "pyproject.toml").write_text(text)
 
@@ -85,7 +106,11 @@ def run_target(
         dotted = module.removesuffix(".py").replace("/", ".")
         patterns = [f"{dotted}.*{fn}__mutmut_*" for fn in target.get("functions", [])]
         cmd = [str(mutmut), "run", "--max-children", str(jobs), *patterns]
-        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+        plugin_path = os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))
+        env = os.environ | {"PYTHONPATH": plugin_path}  # for -p heap_freeze
+        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env=env)
+        generated = re.search(r"done in (\d+)ms", proc.stdout)  # mutmut's mutant generation
+        rate = re.search(r"([\d.]+) mutations/second", proc.stdout)
         meta_path = work / "mutants" / f"{module}.meta"
         if not meta_path.exists():
             sys.exit(f"mutation: mutmut failed on {module}: {proc.stderr.strip().splitlines()[-1:]}")
@@ -118,6 +143,8 @@ def run_target(
         "score": round(counts["killed"] / denominator, 4) if denominator else None,
         "survivors": survivors,
         "stale_equivalents": stale,
+        "generate_s": round(int(generated.group(1)) / 1000, 1) if generated else None,
+        "mutants_per_s": float(rate.group(1)) if rate else None,
     }
 
 
@@ -141,11 +168,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         t0 = time.monotonic()
         result = run_target(target, equivalents, mutmut, args.jobs)
+        result["seconds"] = round(time.monotonic() - t0, 1)
         report["modules"][target["module"]] = result
         print(
             f"{target['module']}: killed {result['killed']}, survived {result['survived']}, "
             f"timeout {result['timeout']}, equivalent {result['equivalent']}, score {result['score']} "
-            f"({time.monotonic() - t0:.0f} s)"
+            f"({result['seconds']:.0f} s)"
         )
         for line in result["survivors"]:
             print(f"  survived: {line}")
