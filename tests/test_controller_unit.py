@@ -11,15 +11,17 @@ bisection, hand formulas).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
 from numpy.typing import ArrayLike
+from scipy import optimize
 from scipy.optimize import linprog
 
 from flatmpc.config import merge
-from flatmpc.controller import TubeController, largest_step, saturate_into
+from flatmpc.controller import TubeController, largest_step, saturate_into, without_recovery
 from flatmpc.errors import ReferenceTrajectoryError
 from flatmpc.flatness import discrete_model, phi_psi
 from flatmpc.mpc import MpcSolution
@@ -522,3 +524,178 @@ def test_the_refusal_names_the_references_bounds(design: TubeDesign) -> None:
         TubeController(design, _ref_with_vref(np.array([0.0, -0.31, 0.0])), backend="clarabel")
     upper, lower = str(info.value).split("(upper)")
     assert "0.31" not in upper and "-0.31" in lower  # v_ref_y reaches down to -0.31, up to 0
+
+
+# --- without_recovery ---------------------------------------------------------------------------
+
+
+def test_without_recovery_switches_only_the_recovery_law_off(recovery_design: TubeDesign) -> None:
+    d = recovery_design
+    off = without_recovery(d)
+    assert off.config.tuning.recovery_level == 0.0
+    assert d.config.tuning.recovery_level == 2.0  # the original is left as it was
+    assert replace(off.config.tuning, recovery_level=2.0) == d.config.tuning  # nothing else changed
+    assert off.config.model == d.config.model and off.config.disturbance == d.config.disturbance
+    for name in ("A", "B", "K", "P"):
+        np.testing.assert_array_equal(getattr(off, name), getattr(d, name))
+    for name in ("Z", "V_star", "V_tilde", "V_in"):
+        np.testing.assert_array_equal(getattr(off, name).A, getattr(d, name).A)
+        np.testing.assert_array_equal(getattr(off, name).b, getattr(d, name).b)
+    assert off.eps_f == d.eps_f
+    # an error far outside the previous step's tube: recovery with d, eq. 24 without it
+    ref = moving_reference()
+    e = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for design, recovers in ((d, True), (off, False)):
+        ctrl = scripted(design, ref, [SolveStatus.OPTIMAL])
+        ctrl.step(ref.x_ref[0], 0.0, 0)
+        cmd = ctrl.step(ref.x_ref[1] + e, 0.0, 1)
+        assert cmd.recovery == recovers == ctrl.recovering and ctrl.recoveries == int(recovers)
+        if not recovers:
+            s = ctrl.solver
+            np.testing.assert_allclose(cmd.v, ref.v_ref[1] + s.v0 + design.K @ (e - s.x0), atol=1e-12)
+
+
+# --- the exit from recovery is exact membership of Z (as the C step: tol 0) ------------------------
+
+
+def test_recovery_ends_only_once_inside_Z_without_tolerance(recovery_design: TubeDesign) -> None:
+    """``x~`` a hair (1e-10, far below any tolerance's 1e-9) outside ``Z`` keeps the recovery law;
+    the C step (``in_scaled_z(x~, 1, 0)``) decides the same. The facet is found from ``Z``'s rows."""
+    d = recovery_design
+    ref = moving_reference()
+    direction = np.array([0.3, -0.1, 0.5, 0.2, 1.0, 0.1])
+    a = d.Z.A @ direction
+    pos = a > 0
+    facet = np.flatnonzero(pos)[np.argmin(d.Z.b[pos] / a[pos])]  # the facet the ray crosses first
+    assert np.linalg.norm(d.Z.A[facet]) == pytest.approx(1.0)
+    outside = direction * (d.Z.b[facet] + 1e-10) / a[facet]  # 1e-10 m outside that facet
+    inside = direction * (d.Z.b[facet] - 1e-10) / a[facet]
+    assert (d.Z.A @ outside - d.Z.b).max() == pytest.approx(1e-10, rel=1e-3)
+    ctrl = scripted(d, ref, [SolveStatus.OPTIMAL])
+    ctrl.step(ref.x_ref[0], 0.0, 0)
+    assert ctrl.step(ref.x_ref[1] + np.array([4.0, 0, 0, 0, 0, 0]), 0.0, 1).recovery
+    assert ctrl.step(ref.x_ref[2] + outside, 0.0, 2).recovery  # not back in Z yet
+    assert not ctrl.step(ref.x_ref[3] + inside, 0.0, 3).recovery
+    assert ctrl.recoveries == 1
+
+
+# --- reset -----------------------------------------------------------------------------------------
+
+
+def test_reset_forgets_the_run_and_keeps_the_counters() -> None:
+    """After ``reset`` a new run starts as a new controller would (no estimate, no recovery, no
+    previous plan whose tube could be left); the counts of the old run stay."""
+    tuning = {"recovery_level": 2.0, "offset_free": True, "observer_gain": 1.0, "d_max": 0.2}
+    d = synthesize(merge({"reference": {"vref_box": [V_BOX] * 3}, "tuning": tuning}))
+    ref = moving_reference()
+    ctrl = scripted(d, ref, [SolveStatus.OPTIMAL, SolveStatus.OPTIMAL, SolveStatus.INFEASIBLE])
+    far = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    ctrl.step(ref.x_ref[0], 0.0, 0)
+    ctrl.step(ref.x_ref[1] + far, 0.0, 1)  # leaves the tube, and a residual for the observer
+    ctrl.step(ref.x_ref[2] + far, 0.0, 2)  # still recovering; a failed solve
+    assert ctrl.recovering and ctrl.observer is not None and np.any(ctrl.observer.estimate != 0)
+    counts = (ctrl.recoveries, ctrl.fallbacks, dict(ctrl.statuses))
+    assert counts == (1, 1, {SolveStatus.OPTIMAL: 2, SolveStatus.INFEASIBLE: 1})
+    ctrl.reset()
+    assert ctrl.recovering is False
+    np.testing.assert_array_equal(ctrl.observer.estimate, np.zeros(3))
+    assert (ctrl.recoveries, ctrl.fallbacks, dict(ctrl.statuses)) == counts
+    # step 3 follows step 2 of the old run: without reset the far error would be recovery at
+    # once (no plan at step 2, but recovering), and the observer would see a residual
+    cmd = ctrl.step(ref.x_ref[3] + far, 0.0, 3)
+    assert not cmd.recovery and not ctrl.recovering
+    np.testing.assert_array_equal(cmd.compensation, np.zeros(3))  # the first update: no residual
+
+
+def test_reset_forgets_the_previous_plan(recovery_design: TubeDesign) -> None:
+    """A plan at step k, then reset: an error at k + 1 outside that plan's tube is not a recovery."""
+    ref = moving_reference()
+    far = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    ctrl = scripted(recovery_design, ref, [SolveStatus.OPTIMAL])
+    ctrl.step(ref.x_ref[0], 0.0, 0)
+    ctrl.reset()
+    assert ctrl.observer is None
+    cmd = ctrl.step(ref.x_ref[1] + far, 0.0, 1)
+    assert not cmd.recovery and ctrl.recoveries == 0
+    assert ctrl.step(ref.x_ref[2] + 2 * far, 0.0, 2).recovery  # the new run's plan counts again
+
+
+# --- a design with a state box: the warning and the solver's parameter ------------------------------
+
+
+def boxed_design(floor: float, wall: float = math.inf) -> TubeDesign:
+    """The unit tests' design with a state box ``z >= floor`` (and ``x <= wall``), m."""
+    box = [-math.inf, wall, -math.inf, math.inf, floor, math.inf]
+    return synthesize(merge({"reference": {"vref_box": [V_BOX] * 3}, "tuning": {"recovery_level": 0.0, "state_box": box}}))
+
+
+def z_reach_below(design: TubeDesign) -> float:
+    """How far ``E_f (+) Z`` reaches below its centre in z (m): SLSQP over ``E_f``, LP over ``Z``."""
+    ef = optimize.minimize(
+        lambda x: x[4],
+        np.full(6, 0.01),
+        constraints=[{"type": "ineq", "fun": lambda x: design.eps_f - x @ design.P @ x}],
+        method="SLSQP",
+        options={"ftol": 1e-12},
+    )
+    c = np.zeros(6)
+    c[4] = 1.0
+    z = linprog(c, A_ub=design.Z.A, b_ub=design.Z.b, bounds=[(None, None)] * 6, method="highs")
+    assert z.status == 0
+    return -float(ef.fun) - float(z.fun)
+
+
+def test_the_state_box_warning_appears_exactly_when_the_terminal_tube_leaves_the_box(
+    design: TubeDesign, caplog: pytest.LogCaptureFixture
+) -> None:
+    ref = moving_reference()
+    lowest = ref.x_ref[:, 4].min()
+    probe = boxed_design(lowest - 1.0)
+    reach = z_reach_below(probe)  # does not depend on the box
+    assert 0.01 < reach < 1.0
+    cases = [
+        (design, False),  # no box: nothing to leave, however low the reference
+        (boxed_design(lowest - 1.01 * reach), False),  # the whole x_ref (+) E_f (+) Z above the floor
+        (boxed_design(lowest - 0.99 * reach), True),  # the lowest sample's tube dips below it
+        (boxed_design(lowest - 1.0, wall=ref.x_ref[:, 0].max()), True),  # another side: on the wall
+    ]
+    for d, warns in cases:
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="flatmpc.controller"):
+            TubeController(d, ref, backend="clarabel")
+        texts = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+        if warns:
+            assert len(texts) == 1
+            assert "'moving'" in texts[0] and "state box" in texts[0] and "recursive feasibility" in texts[0]
+        else:
+            assert texts == []
+
+
+@pytest.mark.parametrize("wall", [math.inf, 3.0])  # one finite side (m_s = 1), two
+def test_with_a_state_box_the_solver_gets_the_box_rows_over_the_reference_window(wall: float) -> None:
+    """The parameter's box part at step ``k`` is ``s - h_Z(S) - S x_ref_{k+i}``, ``i = 0..N``, the
+    reference held at its last sample past the end (``h_Z`` by LP from ``Z``'s rows)."""
+    floor = -4.0
+    d = boxed_design(floor, wall)
+    ref = moving_reference()
+    N = d.horizon
+    ctrl = scripted(d, ref, [SolveStatus.OPTIMAL])
+
+    def h_Z(row: np.ndarray) -> float:
+        res = linprog(-row, A_ub=d.Z.A, b_ub=d.Z.b, bounds=[(None, None)] * 6, method="highs")
+        assert res.status == 0
+        return -float(res.fun)
+
+    up_x, down_z = np.eye(6)[0], -np.eye(6)[4]
+    sides = [(down_z, -floor)] + ([(up_x, wall)] if np.isfinite(wall) else [])
+    for k in (0, 2, len(ref) - 1, len(ref) + 3):
+        ctrl.step(ref.x_ref[min(k, len(ref))] + 0.01, 0.0, k)
+        rhs = ctrl.solver.calls[-1][1]
+        m_v = d.V_star.b.size
+        np.testing.assert_array_equal(rhs[:m_v], d.V_star.b)
+        box = rhs[m_v:].reshape(N + 1, -1)
+        assert box.shape[1] == len(sides)
+        for i in range(N + 1):
+            x_ref = ref.x_ref[min(k + i, len(ref))]
+            expected = sorted(bound - h_Z(row) - row @ x_ref for row, bound in sides)
+            np.testing.assert_allclose(sorted(box[i]), expected, atol=1e-7)
