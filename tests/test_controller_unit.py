@@ -626,7 +626,9 @@ def test_reset_forgets_the_previous_plan(recovery_design: TubeDesign) -> None:
 def boxed_design(floor: float, wall: float = math.inf) -> TubeDesign:
     """The unit tests' design with a state box ``z >= floor`` (and ``x <= wall``), m."""
     box = [-math.inf, wall, -math.inf, math.inf, floor, math.inf]
-    return synthesize(merge({"reference": {"vref_box": [V_BOX] * 3}, "tuning": {"recovery_level": 0.0, "state_box": box}}))
+    return synthesize(
+        merge({"reference": {"vref_box": [V_BOX] * 3}, "tuning": {"recovery_level": 0.0, "state_box": box}})
+    )
 
 
 def z_reach_below(design: TubeDesign) -> float:
