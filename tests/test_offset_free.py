@@ -233,3 +233,24 @@ def test_a_ramping_disturbance_is_tracked_within_its_slew_bound(gain: float) -> 
         last_error = k * s - d_hat
     bound = error_bound(observer.B_plus, np.zeros(6), slew=np.abs(s), gain=gain)
     np.testing.assert_allclose(np.abs(last_error), bound, rtol=1e-6)
+
+
+def test_residual_box_by_hand() -> None:
+    """``W' (+) B_d E``: half-widths add, and the signs of ``B_d`` do not cancel (``|B_d| E``)."""
+    B = np.array(
+        [
+            [0.5, 0.0, 0.0],
+            [-2.0, 0.0, 0.0],
+            [0.0, 0.5, -0.25],
+            [0.0, 2.0, 0.0],
+            [0.0, 0.0, 0.5],
+            [1.0, 0.0, -2.0],
+        ]
+    )
+    fast = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06]
+    E = [0.1, 0.2, 0.4]
+    np.testing.assert_allclose(
+        residual_box(B, fast, E),
+        [0.01 + 0.05, 0.02 + 0.2, 0.03 + 0.1 + 0.1, 0.04 + 0.4, 0.05 + 0.2, 0.06 + 0.1 + 0.8],
+    )
+    np.testing.assert_allclose(residual_box(B, fast, np.zeros(3)), fast)  # no estimate error: W' itself
