@@ -668,7 +668,9 @@ def test_the_state_box_warning_appears_exactly_when_the_terminal_tube_leaves_the
         texts = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
         if warns:
             assert len(texts) == 1
-            assert "'moving'" in texts[0] and "state box" in texts[0] and "recursive feasibility" in texts[0]
+            text = texts[0]  # names the reference, the condition and what it may cost
+            assert "'moving'" in text and "x_ref (+) E_f (+) Z leaves the state box" in text
+            assert "recursive feasibility" in text
         else:
             assert texts == []
 
