@@ -703,3 +703,16 @@ def test_with_a_state_box_the_solver_gets_the_box_rows_over_the_reference_window
             x_ref = ref.x_ref[min(k + i, len(ref))]
             expected = sorted(bound - h_Z(row) - row @ x_ref for row, bound in sides)
             np.testing.assert_allclose(sorted(box[i]), expected, atol=1e-7)
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps >= np.finfo(np.float64).eps, reason="no extended precision")
+def test_a_state_in_extended_precision_is_controlled_in_double(design: TubeDesign) -> None:
+    """The same command, in float64, for a state given as ``np.longdouble`` as for its float64 values."""
+    ref = moving_reference()
+    x = ref.x_ref[2] + np.array([0.05, -0.02, 0.03, 0.01, -0.04, 0.0])
+    plain = scripted(design, ref, [SolveStatus.OPTIMAL]).step(x, 0.0, 2)
+    ctrl = scripted(design, ref, [SolveStatus.OPTIMAL])
+    cmd = ctrl.step(np.asarray(x, dtype=np.longdouble), 0.0, 2)
+    assert cmd.v.dtype == np.float64
+    np.testing.assert_array_equal(cmd.v, plain.v)
+    assert (cmd.T, cmd.phi, cmd.theta) == (plain.T, plain.phi, plain.theta)

@@ -254,3 +254,48 @@ def test_residual_box_by_hand() -> None:
         [0.01 + 0.05, 0.02 + 0.2, 0.03 + 0.1 + 0.1, 0.04 + 0.4, 0.05 + 0.2, 0.06 + 0.1 + 0.8],
     )
     np.testing.assert_allclose(residual_box(B, fast, np.zeros(3)), fast)  # no estimate error: W' itself
+
+
+def ext(a) -> np.ndarray:
+    """``a`` in extended precision (``np.longdouble``), the same values."""
+    return np.asarray(a, dtype=np.longdouble)
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps >= np.finfo(np.float64).eps, reason="no extended precision")
+def test_the_bounds_compute_in_double_whatever_the_inputs_precision(skewed: TubeDesign) -> None:
+    """Weights, fast part, slew and ``E`` given in extended or single precision: float64 results, equal
+    to those for the same values in float64 (a float32 slew is divided by the gain in float64)."""
+    B = skewed.B
+    Bp = left_inverse(B, W_SKEW)
+    fast, slew = 0.5 * W_SKEW, np.array([0.01, 0.02, 0.03])
+    E = error_bound(Bp, fast, slew, gain=0.3)
+    got = [left_inverse(B, ext(W_SKEW)), error_bound(Bp, ext(fast), ext(slew), gain=0.3)]
+    got.append(residual_box(B, ext(fast), ext(E)))
+    for value, expected in zip(got, [Bp, E, residual_box(B, fast, E)], strict=True):
+        assert value.dtype == np.float64
+        np.testing.assert_array_equal(value, expected)
+    s32 = slew.astype(np.float32)
+    E32 = error_bound(Bp, fast, s32, gain=0.3)
+    np.testing.assert_array_equal(E32, np.abs(Bp) @ fast + s32.astype(np.float64) / 0.3)
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps >= np.finfo(np.float64).eps, reason="no extended precision")
+def test_the_observer_computes_in_double_whatever_the_inputs_precision(skewed: TubeDesign) -> None:
+    """States, applied inputs and range in extended precision: the same float64 estimates and
+    compensations as for the same values in float64."""
+    rng = np.random.default_rng(3)
+    xs, vs = rng.normal(size=(4, 6)) * 0.1, rng.normal(size=(3, 3)) * 0.2
+    d_max = (0.05, 0.4, 0.3)  # the first axis clips
+    plain, extended = (
+        observer(skewed, 0.5, d_max),
+        observer(skewed, 0.5, tuple(np.longdouble(d) for d in d_max)),
+    )
+    for k in range(len(xs)):
+        expected = plain.update(xs[k])
+        comp = extended.update(ext(xs[k]))
+        assert comp.dtype == np.float64 and extended.estimate.dtype == np.float64
+        np.testing.assert_array_equal(comp, expected)
+        if k < len(vs):
+            plain.applied(xs[k], vs[k])
+            extended.applied(ext(xs[k]), ext(vs[k]))
+    assert np.abs(plain.estimate[0]) == 0.05 and np.any(np.abs(plain.estimate[1:]) > 0)
