@@ -372,3 +372,69 @@ def test_write_w_max_writes_beside_the_target(tmp_path: Path, monkeypatch: pytes
     (tmp_path / "d").mkdir()
     write_w_max(tmp_path / "d" / "c.toml", [0.01])
     assert [p.name for p in (tmp_path / "d").iterdir()] == ["c.toml"]
+
+
+# --- files read and written as UTF-8 whatever the locale; unreadable files; integer inputs ---------
+
+
+@pytest.fixture
+def ascii_locale():
+    """The C locale's ASCII as the default text encoding (as on a machine without a UTF-8 locale)."""
+    import locale
+
+    saved = locale.setlocale(locale.LC_CTYPE)
+    locale.setlocale(locale.LC_CTYPE, "C")
+    yield
+    locale.setlocale(locale.LC_CTYPE, saved)
+
+
+def test_a_config_with_non_ascii_text_is_updated_under_any_locale(tmp_path: Path, ascii_locale) -> None:
+    path = tmp_path / "c.toml"
+    path.write_bytes("# réglé à la main\n[tuning]\nmu_K = 0.5\n".encode())
+    write_w_max(path, [0.01])
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    assert data["tuning"] == {"mu_K": 0.5} and data["disturbance"] == {"w_max": 0.01}
+
+
+def test_a_non_ascii_field_is_a_bad_number_under_any_locale(tmp_path: Path, ascii_locale) -> None:
+    """Decoded as UTF-8 (not by the locale): the trace reads, and its field is no number."""
+    path = tmp_path / "t.csv"
+    path.write_bytes(
+        (",".join(TRACE_COLUMNS) + "\n" + ",".join(["1.0 µs"] * len(TRACE_COLUMNS)) + "\n").encode()
+    )
+    with pytest.raises(CalibrationError, match="not a number"):
+        load_steps(path)
+
+
+def test_a_non_ascii_header_is_no_trace_under_any_locale(tmp_path: Path, ascii_locale) -> None:
+    path = tmp_path / "other.csv"
+    path.write_bytes("température,k\n1,2\n".encode())
+    with pytest.raises(CalibrationError, match="neither a sim trace nor a flight log"):
+        load_steps(path)
+
+
+def test_invalid_utf8_is_reported_with_the_file(tmp_path: Path) -> None:
+    header = tmp_path / "h.csv"
+    header.write_bytes(b"t,\xff\n")
+    with pytest.raises(CalibrationError, match=r"cannot read .*h\.csv: 'utf-8' codec"):
+        load_steps(header)
+    body = tmp_path / "b.csv"  # the header is a trace's, a later row is not UTF-8
+    body.write_bytes((",".join(TRACE_COLUMNS) + "\n").encode() + b"\xff,1\n")
+    with pytest.raises(CalibrationError, match=r"cannot read .*b\.csv: 'utf-8' codec"):
+        load_steps(body)
+
+
+def test_an_empty_file_is_neither_a_trace_nor_a_log(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.csv"
+    empty.write_bytes(b"")
+    with pytest.raises(CalibrationError, match="neither a sim trace nor a flight log"):
+        load_steps(empty)
+
+
+def test_integer_inputs_give_the_report_of_their_float_values() -> None:
+    """The report (``flatmpc calibrate --json``) does not depend on the inputs' dtype."""
+    w = np.array([[1, -2, 3, -4, 5, -6], [-2, 4, -1, 3, 0, 7], [0, 1, 2, -9, 1, 1]])
+    as_ints = calibrate(w, 10)
+    as_floats = calibrate(w.astype(float), 10.0)
+    assert json.dumps(as_ints) == json.dumps(as_floats)
+    assert as_ints["max"] == [2.0, 4.0, 3.0, 9.0, 5.0, 7.0] and as_ints["design_w_max"] == [10.0] * 6

@@ -223,6 +223,24 @@ def test_the_watchdog_counts_from_its_arming_and_logs_the_wait(
     assert said == [f"no fresh command for {(link.plan_started_at - armed) * 1e3:.0f} ms: open-loop descent"]
 
 
+def test_the_watchdog_log_gives_the_commands_age_in_ms(
+    streaming: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A command 5 s old (backdated, not waited for) is logged as 5000-odd ms: 1 s is 1000 ms."""
+    link, _ = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    with caplog.at_level(logging.ERROR, logger="firmware_bridge.radio"):
+        link.set_watchdog(1.0, lambda: _plan((0.02, 9000)))
+        with link._lock:
+            link._fresh_at -= 5.0
+            fresh_at = link._fresh_at
+        _wait(link.plan_done)
+    said = [r.getMessage() for r in caplog.records if "fresh" in r.getMessage()]
+    age_ms = (link.plan_started_at - fresh_at) * 1000.0
+    assert 5000.0 <= age_ms < 5500.0
+    assert said == [f"no fresh command for {age_ms:.0f} ms: open-loop descent"]
+
+
 def test_the_watchdog_watches_the_smallest_thrust_too(streaming: Any) -> None:
     """A field of 1 (sent as is; the firmware outputs 0 under ``motor_off_below``) is a held thrust."""
     link, _ = streaming

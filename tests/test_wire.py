@@ -540,3 +540,36 @@ def test_hover_problem_defaults_to_earth_gravity_and_a_tenth_margin() -> None:
     # hover 55000: over 54000 with the default margin, inside with margin 0.05 (57000)
     over = ThrustMap(mass_kg=55000 * 2.0**-20, newton_per_unit=2.0**-20, motor_off_below=1000)
     assert hover_problem(over, g=1.0) is not None and hover_problem(over, g=1.0, margin=0.05) is None
+
+
+# The firmware's own numbers, copied here from its sources (bitcraze/crazyflie-firmware
+# src/platform/interface/platform_defaults_cf2.h): THRUST_MAX, THRUST_MIN (N per motor) and
+# VMOTOR2THRUST0..3 of each propeller setup. Up to 2025.12 (``CONFIG_THRUST_BAT_COMPENSATION_TYPE``
+# 0 legacy, 1 2.1+, 2 upgrade kit): 0.1125 / 0.02 (legacy and 2.1+), 0.1625 / 0.03 (upgrade kit).
+# From 2025.12.1 (``CONFIG_CRAZYFLIE_21_PLUS`` / ``_THRUST_UPGRADE_KIT`` / ``_LEGACY_PROPELLERS``):
+# 0.12 / 0.012817578393224994 (2.1+ and legacy), 0.18 / 0.01922636758983749 (upgrade kit).
+FW_LEGACY = (-0.014830744918356092, 0.04724465241828281, -0.01847364358025878, 0.005960923942142)
+FW_PLUS = (-0.02476537915958403, 0.06523793527519485, -0.026792504967750107, 0.006776789303971145)
+FW_UPGRADE_09 = (-0.03978221591250353, 0.10979738851226176, -0.05545304285403245, 0.016215002062640885)
+FW_UPGRADE_121 = (0.006728127583707208, 0.01011557616217668, 0.010263198062061085, 0.0028358638322392503)
+
+
+@pytest.mark.parametrize(
+    ("firmware", "props", "thrust_max", "thrust_min", "fit"),
+    [
+        (FirmwareThrust.V2025_09, Propellers.LEGACY, 0.1125, 0.02, FW_LEGACY),
+        (FirmwareThrust.V2025_09, Propellers.PLUS, 0.1125, 0.02, FW_PLUS),
+        (FirmwareThrust.V2025_09, Propellers.UPGRADE, 0.1625, 0.03, FW_UPGRADE_09),
+        (FirmwareThrust.V2025_12_1, Propellers.LEGACY, 0.12, 0.012817578393224994, FW_LEGACY),
+        (FirmwareThrust.V2025_12_1, Propellers.PLUS, 0.12, 0.012817578393224994, FW_PLUS),
+        (FirmwareThrust.V2025_12_1, Propellers.UPGRADE, 0.18, 0.01922636758983749, FW_UPGRADE_121),
+    ],
+)
+def test_each_curve_is_the_firmwares_and_says_where_it_is(
+    firmware: FirmwareThrust, props: Propellers, thrust_max: float, thrust_min: float, fit: tuple
+) -> None:
+    curve = firmware.curve(props)
+    assert (curve.thrust_max_n, curve.thrust_min_n, curve.vmotor_to_thrust) == (thrust_max, thrust_min, fit)
+    # the source: the tag and file the constants were read from, then their line numbers
+    prefix = f"crazyflie-firmware {firmware.value} src/platform/interface/platform_defaults_cf2.h:"
+    assert curve.source.startswith(prefix) and curve.source[len(prefix)].isdigit()
