@@ -73,7 +73,8 @@ montecarlo: $(STAMP) codegen ## 4 x 1000 episodes on the paper's plant, then on 
 notebooks: $(STAMP) codegen ## execute the notebooks into build/notebooks
 	$(PY) -m flatmpc.notebooks
 
-mutation: $(STAMP) codegen ## mutation testing of the safety, control and simulation paths into build/mutation.json (not in CI)
+mutation: $(STAMP) ## mutation testing of the safety, control and simulation paths into build/mutation.json (not in CI)
+	$(PY) -m flatmpc codegen --out $(BUILD)
 	$(PY) tests/mutation/run.py
 
 clean: ## remove build outputs (not the venv)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 from types import SimpleNamespace
@@ -13,6 +11,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge.flightlog import FlightLogWriter, StepRecord
+from flatmpc import cli
 from flatmpc.calibrate import (
     TRACE_COLUMNS,
     CalibrationError,
@@ -36,9 +35,16 @@ from flatmpc.synthesis import design_for
 BOX = np.array([0.01, 0.004, 0.012, 0.006, 0.008, 0.01])  # inside the paper's W = 0.02
 
 
-def run(*args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "flatmpc", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+def run(capsys: pytest.CaptureFixture[str], *args: str) -> SimpleNamespace:
+    """``flatmpc ARGS`` in-process through :func:`flatmpc.cli.main`, the code the console entry
+    runs (``python -m flatmpc`` itself is run for real by tests/test_cli_hostile.py)."""
+    capsys.readouterr()
+    try:
+        code = cli.main(list(args))
+    except SystemExit as exc:  # argparse's errors
+        code = int(exc.code or 0)
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
 
 
 @pytest.fixture(scope="module")
@@ -102,12 +108,14 @@ def test_flight_log_and_quantiles(config: Config, tmp_path: Path) -> None:
     assert not calibrate(realized, BOX * 0.5)["covered"]
 
 
-def test_cli_calibrate_writes_a_config_that_covers(episode, tmp_path: Path) -> None:
+def test_cli_calibrate_writes_a_config_that_covers(
+    episode, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ep, _ = episode
     trace = write_trace(tmp_path / "t.csv", ep.t, ep.x, ep.x_ref, ep.v, ep.compensation)
     out = tmp_path / "cal.toml"
     out.write_text("[tuning]\nmu_K = 0.5\n")
-    res = run("calibrate", str(trace), "--out", str(out), "--json")
+    res = run(capsys, "calibrate", str(trace), "--out", str(out), "--json")
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["covered"] and len(doc["w_max_needed"]) == 6
@@ -116,15 +124,15 @@ def test_cli_calibrate_writes_a_config_that_covers(episode, tmp_path: Path) -> N
     assert written["disturbance"]["w_max"] == doc["w_max_needed"]
     config = load_config(out)
     assert config.disturbance.w_max == tuple(doc["w_max_needed"])
-    res = run("calibrate", str(trace))
+    res = run(capsys, "calibrate", str(trace))
     assert res.returncode == 0 and "covers" in res.stdout
 
 
-def test_cli_calibrate_user_errors(tmp_path: Path) -> None:
+def test_cli_calibrate_user_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "x.csv"
     bad.write_text("a,b\n1,2\n")
     for args in (("calibrate", str(tmp_path / "missing.csv")), ("calibrate", str(bad))):
-        res = run(*args)
+        res = run(capsys, *args)
         assert res.returncode == 2 and "Traceback" not in res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
 

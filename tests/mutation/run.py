@@ -87,11 +87,34 @@ def _configure(work: Path, module: str, tests: list[str]) -> None:
     (work / "pyproject.toml").write_text(text)
 
 
-def _mutated_line(work: Path, mutmut: Path, name: str) -> str:
-    """The first added line of ``mutmut show name`` (the mutant's new code)."""
-    out = subprocess.run([str(mutmut), "show", name], cwd=work, capture_output=True, text=True).stdout
-    added = [ln[1:].strip() for ln in out.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
-    return added[0] if added else ""
+_SHOW = """
+import json, sys
+from mutmut.mutation.diff_apply import get_diff_for_mutant
+path, names = sys.argv[1], json.loads(sys.stdin.read())
+lines = {}
+for name in names:
+    diff = get_diff_for_mutant(name, path=path)
+    added = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+    lines[name] = added[0] if added else ""
+print(json.dumps(lines))
+"""
+
+
+def _mutated_lines(work: Path, module: str, names: list[str]) -> dict[str, str]:
+    """The first added line of each mutant's diff (its new code), as ``mutmut show`` prints it,
+    for all ``names`` in one process (one ``mutmut show`` each took seconds on a loaded machine)."""
+    if not names:
+        return {}
+    proc = subprocess.run(
+        [sys.executable, "-c", _SHOW, module],
+        cwd=work,
+        input=json.dumps(names),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    lines: dict[str, str] = json.loads(proc.stdout)
+    return lines
 
 
 def run_target(
@@ -120,16 +143,22 @@ def run_target(
             codes = {k: v for k, v in codes.items() if any(w in k for w in wanted)}
         counts: Counter[str] = Counter()
         survivors, stale = [], []
-        for name, code in sorted(codes.items()):
-            status = STATUS.get(code, "killed") if code is not None else "not_checked"
+        statuses = {
+            name: STATUS.get(code, "killed") if code is not None else "not_checked"
+            for name, code in codes.items()
+        }
+        lines = _mutated_lines(
+            work, module, sorted(n for n, st in statuses.items() if st in ("survived", "no_tests"))
+        )
+        for name, status in sorted(statuses.items()):
             if status in ("survived", "no_tests"):
                 reason_line = equivalents.get(name)
                 if reason_line is not None:
-                    if reason_line == _mutated_line(work, mutmut, name):
+                    if reason_line == lines[name]:
                         counts["equivalent"] += 1
                         continue
                     stale.append(name)
-                survivors.append(f"{name} [{status}]: {_mutated_line(work, mutmut, name)}")
+                survivors.append(f"{name} [{status}]: {lines[name]}")
                 counts["survived" if status == "survived" else "no_tests"] += 1
             else:
                 counts[status] += 1
