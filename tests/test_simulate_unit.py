@@ -8,6 +8,7 @@ own plans, footnote 1's RMS on a hand-computed case, and the pooled Monte Carlo 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import multiprocessing
 import multiprocessing.context
@@ -20,7 +21,9 @@ import numpy as np
 import pytest
 from numpy.typing import ArrayLike
 
+from flatmpc import simulate
 from flatmpc.baselines import nominal_design
+from flatmpc.command import Command
 from flatmpc.config import merge
 from flatmpc.controller import TubeController
 from flatmpc.flatness import discrete_model, phi_psi
@@ -532,3 +535,64 @@ def test_an_episode_is_seeded_with_0_by_default(design: TubeDesign) -> None:
     default = run_episode(controller(design, line_reference(4)), disturbance="uniform")
     zero = run_episode(controller(design, line_reference(4)), disturbance="uniform", seed=0)
     np.testing.assert_array_equal(default.w, zero.w)
+
+
+# --- the plant's gravity, the input set's tolerance, an interruption after some episodes ---------
+
+
+@dataclass
+class Fixed:
+    """A controller that holds the reference and sends one fixed ``[T, phi, theta]`` every step."""
+
+    design: TubeDesign
+    reference: Reference
+    T: float
+    has_tube: bool = True
+
+    def reset(self) -> None:
+        pass
+
+    def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        k = min(k, len(self.reference))
+        return self.reference.x_ref[k], np.zeros(3)
+
+    def step(self, x: ArrayLike, psi: float, k: int) -> Command:
+        return Command(T=self.T, phi=0.0, theta=0.0)
+
+
+def test_the_plant_falls_with_the_designs_gravity(design: TubeDesign) -> None:
+    """``T = g`` of the design (9.5 here) holds the vertical speed: the plant's g is the design's."""
+    config = merge({"model": {"g": 9.5}, "tuning": {"recovery_level": 0.0}})
+    moon = dataclasses.replace(design, config=config)
+    ep = run_episode(Fixed(moon, line_reference(6), T=9.5), plant_drag=(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(ep.x[:, 5], ep.x[0, 5], atol=1e-9)  # vz unchanged
+    ep = run_episode(Fixed(moon, line_reference(6), T=9.81), plant_drag=(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(np.diff(ep.x[:, 5]), 0.31 * TS, rtol=1e-9)  # 0.31 m/s^2 up
+
+
+def test_a_thrust_just_past_t_max_is_an_input_violation(design: TubeDesign) -> None:
+    T_max = design.config.model.T_max
+    over = run_episode(Fixed(design, line_reference(4), T=T_max + 1e-6))
+    assert not np.any(over.in_U) and over.metrics()["input_violations"] == 4
+    at = run_episode(Fixed(design, line_reference(4), T=T_max + 1e-10))  # within the 1e-9 tolerance
+    assert np.all(at.in_U)
+
+
+def test_an_interruption_after_two_episodes_summarizes_those_two(
+    design: TubeDesign, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished = [_metrics(0.01, 2, True, 1, 3, [1.0]), _metrics(0.03, 1, False, 2, 5, [2.0])]
+
+    def run_seed(args: tuple[int, dict[str, Any]]) -> dict[str, Any]:
+        seed, _ = args
+        if seed == 2:
+            raise KeyboardInterrupt
+        return finished[seed]
+
+    monkeypatch.setattr(simulate, "_run_seed", run_seed)
+    with pytest.raises(KeyboardInterrupt) as info:
+        monte_carlo(design, line_reference(4), 5, processes=1, backend="clarabel", progress=False)
+    assert str(info.value) == (
+        "2 of 5 episodes finished: RMS error 2.00 cm (worst 3.00 cm), tube violations 3, "
+        "solver failures 6, floor crashes 1"
+    )
