@@ -88,6 +88,16 @@ def test_the_stream_holds_the_latest_command(streaming: Any) -> None:
     assert link.streaming and not link.descending_open_loop and link.plan_reason is None
 
 
+def test_the_stream_waits_for_each_period(streaming: Any) -> None:
+    """Held for 0.2 s at 100 Hz: about 20 setpoints, never a burst (a loaded machine sends fewer)."""
+    link, cf = streaming
+    link.set_command(Command(T=9.5, phi=0.0, theta=0.0))
+    t0 = link.last_sent_at
+    time.sleep(0.2)
+    held = cf.after(t0)
+    assert 1 <= len(held) <= 1 + 0.25 / PERIOD
+
+
 def test_the_watchdog_flies_the_plan_then_stops(streaming: Any) -> None:
     link, cf = streaming
     calls: list[float] = []
