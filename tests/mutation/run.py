@@ -8,13 +8,15 @@ collected. mutmut runs each mutant against only those of the tests that called t
 on the unmutated code (its stats run), stopping at the first failure, in a child forked from one
 process that has imported everything (``heap_freeze`` keeps the children's garbage collections off
 the inherited heap); a mutant that runs past ``(t + TIMEOUT_CONSTANT) * TIMEOUT_MULTIPLIER``
-(``t``: its tests' time) is a timeout. Survivors listed in ``equivalent.toml`` (one line of reason each: the mutant cannot
-change behaviour) are counted as ``equivalent``; every other survivor is listed.
+(``t``: its tests' time) is a timeout. Survivors listed in ``equivalent.toml`` (one line of
+reason each: the mutant cannot change behaviour) are counted as ``equivalent``; every other
+survivor is listed, and so is an entry of the module that matched no survivor (``unused``).
 
 Writes ``build/mutation.json``::
 
     {"modules": {path: {"killed", "survived", "timeout", "equivalent", "no_tests", "score",
-                        "survivors": [name, ...], "seconds": float, "generate_s": float,
+                        "survivors": [name, ...], "stale_equivalents": [...],
+                        "unused_equivalents": [...], "seconds": float, "generate_s": float,
                         "mutants_per_s": float}}, "seconds": float}
 
 ``seconds`` of a module include mutmut's generation of its mutants (``generate_s``, the whole
@@ -93,7 +95,10 @@ from mutmut.mutation.diff_apply import get_diff_for_mutant
 path, names = sys.argv[1], json.loads(sys.stdin.read())
 lines = {}
 for name in names:
-    diff = get_diff_for_mutant(name, path=path)
+    try:
+        diff = get_diff_for_mutant(name, path=path)
+    except FileNotFoundError:  # no such mutant (any more)
+        diff = ""
     added = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
     lines[name] = added[0] if added else ""
 print(json.dumps(lines))
@@ -143,6 +148,7 @@ def run_target(
             codes = {k: v for k, v in codes.items() if any(w in k for w in wanted)}
         counts: Counter[str] = Counter()
         survivors, stale = [], []
+        matched: set[str] = set()
         statuses = {
             name: STATUS.get(code, "killed") if code is not None else "not_checked"
             for name, code in codes.items()
@@ -156,12 +162,14 @@ def run_target(
                 if reason_line is not None:
                     if reason_line == lines[name]:
                         counts["equivalent"] += 1
+                        matched.add(name)
                         continue
                     stale.append(name)
                 survivors.append(f"{name} [{status}]: {lines[name]}")
                 counts["survived" if status == "survived" else "no_tests"] += 1
             else:
                 counts[status] += 1
+    unused = sorted(n for n in equivalents if n.startswith(f"{dotted}.") and n not in matched | set(stale))
     denominator = counts["killed"] + counts["survived"] + counts["no_tests"]
     return {
         "killed": counts["killed"],
@@ -172,6 +180,7 @@ def run_target(
         "score": round(counts["killed"] / denominator, 4) if denominator else None,
         "survivors": survivors,
         "stale_equivalents": stale,
+        "unused_equivalents": unused,
         "generate_s": round(int(generated.group(1)) / 1000, 1) if generated else None,
         "mutants_per_s": float(rate.group(1)) if rate else None,
     }
@@ -208,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  survived: {line}")
         for name in result["stale_equivalents"]:
             print(f"  stale equivalent entry (its mutated line changed): {name}")
+        for name in result["unused_equivalents"]:
+            print(f"  unused equivalent entry (no such survivor: killed, or gone): {name}")
     report["seconds"] = round(time.monotonic() - start, 1)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
