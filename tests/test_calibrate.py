@@ -426,8 +426,11 @@ def test_invalid_utf8_is_reported_with_the_file(tmp_path: Path) -> None:
     header.write_bytes(b"t,\xff\n")
     with pytest.raises(CalibrationError, match=r"cannot read .*h\.csv: 'utf-8' codec"):
         load_steps(header)
-    body = tmp_path / "b.csv"  # the header is a trace's, a later row is not UTF-8
-    body.write_bytes((",".join(TRACE_COLUMNS) + "\n").encode() + b"\xff,1\n")
+    body = (
+        tmp_path / "b.csv"
+    )  # a trace's header and 16 kB of rows (past a first decoded chunk), then not UTF-8
+    rows = (",".join(["1.0"] * len(TRACE_COLUMNS)) + "\n") * 200
+    body.write_bytes((",".join(TRACE_COLUMNS) + "\n" + rows).encode() + b"\xff,1\n")
     with pytest.raises(CalibrationError, match=r"cannot read .*b\.csv: 'utf-8' codec"):
         load_steps(body)
 
