@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import pytest
 
@@ -84,22 +85,23 @@ def test_a_single_setpoint_has_no_interval_and_no_latency_yet(monkeypatch: pytes
     clock = _Clock()
     monkeypatch.setattr(radio, "time", clock)
     link = _link()
-    empty = link.stats()
-    assert (empty.sent, empty.rate_hz, empty.period_ms_mean, empty.jitter_ms, empty.max_gap_ms) == (
-        0,
-        0,
-        0,
-        0,
-        0,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy warning about empty samples
+        empty = link.stats()
+    assert (empty.sent, empty.rate_hz, empty.max_gap_ms) == (0, 0.0, 0.0)
+    assert empty.period_ms_mean == 0.0 and empty.jitter_ms == 0.0
     assert math.isnan(empty.latency_ms_median) and math.isnan(empty.latency_ms_p99)
     clock.now = 3.0
     link._send(Setpoint(0.0, 0.0, 0.0, 9000))
     one = link.stats()
     assert (one.sent, one.rate_hz, one.period_ms_mean, one.jitter_ms, one.max_gap_ms) == (1, 0, 0, 0, 0)
-    link._send(Setpoint(0.0, 0.0, 0.0, 9000))  # at the same instant: no duration, no rate
-    assert link.stats().rate_hz == 0.0 and link.stats().sent == 2
+    same = _link()
+    for _ in range(2):
+        same._send(Setpoint(0.0, 0.0, 0.0, 9000))  # at the same instant: no duration, no rate
+    assert same.stats().rate_hz == 0.0 and same.stats().sent == 2
+    clock.now = 3.5
+    link._send(Setpoint(0.0, 0.0, 0.0, 9000))  # two setpoints: one interval of 0.5 s
+    assert link.stats().rate_hz == pytest.approx(2.0) and link.stats().max_gap_ms == pytest.approx(500.0)
     link._latencies = [0.007]
-    assert link.stats().latency_ms_median == pytest.approx(
-        7.0
-    ) and link.stats().latency_ms_p99 == pytest.approx(7.0)
+    assert link.stats().latency_ms_median == pytest.approx(7.0)
+    assert link.stats().latency_ms_p99 == pytest.approx(7.0)

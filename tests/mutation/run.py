@@ -143,6 +143,9 @@ def run_target(
         if not meta_path.exists():
             sys.exit(f"mutation: mutmut failed on {module}: {proc.stderr.strip().splitlines()[-1:]}")
         codes: dict[str, int | None] = json.loads(meta_path.read_text())["exit_code_by_key"]
+        if codes and all(code is None for code in codes.values()):  # e.g. the clean run failed
+            tail = (proc.stdout.strip().splitlines() + proc.stderr.strip().splitlines())[-15:]
+            sys.exit(f"mutation: mutmut checked no mutant of {module}:\n" + "\n".join(tail))
         if patterns:
             wanted = [f"{fn}__mutmut_" for fn in target["functions"]]
             codes = {k: v for k, v in codes.items() if any(w in k for w in wanted)}
