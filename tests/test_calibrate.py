@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 from types import SimpleNamespace
@@ -13,6 +11,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge.flightlog import FlightLogWriter, StepRecord
+from flatmpc import cli
 from flatmpc.calibrate import (
     TRACE_COLUMNS,
     CalibrationError,
@@ -36,9 +35,16 @@ from flatmpc.synthesis import design_for
 BOX = np.array([0.01, 0.004, 0.012, 0.006, 0.008, 0.01])  # inside the paper's W = 0.02
 
 
-def run(*args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "flatmpc", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+def run(capsys: pytest.CaptureFixture[str], *args: str) -> SimpleNamespace:
+    """``flatmpc ARGS`` in-process through :func:`flatmpc.cli.main`, the code the console entry
+    runs (``python -m flatmpc`` itself is run for real by tests/test_cli_hostile.py)."""
+    capsys.readouterr()
+    try:
+        code = cli.main(list(args))
+    except SystemExit as exc:  # argparse's errors
+        code = int(exc.code or 0)
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
 
 
 @pytest.fixture(scope="module")
@@ -102,12 +108,14 @@ def test_flight_log_and_quantiles(config: Config, tmp_path: Path) -> None:
     assert not calibrate(realized, BOX * 0.5)["covered"]
 
 
-def test_cli_calibrate_writes_a_config_that_covers(episode, tmp_path: Path) -> None:
+def test_cli_calibrate_writes_a_config_that_covers(
+    episode, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ep, _ = episode
     trace = write_trace(tmp_path / "t.csv", ep.t, ep.x, ep.x_ref, ep.v, ep.compensation)
     out = tmp_path / "cal.toml"
     out.write_text("[tuning]\nmu_K = 0.5\n")
-    res = run("calibrate", str(trace), "--out", str(out), "--json")
+    res = run(capsys, "calibrate", str(trace), "--out", str(out), "--json")
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["covered"] and len(doc["w_max_needed"]) == 6
@@ -116,15 +124,15 @@ def test_cli_calibrate_writes_a_config_that_covers(episode, tmp_path: Path) -> N
     assert written["disturbance"]["w_max"] == doc["w_max_needed"]
     config = load_config(out)
     assert config.disturbance.w_max == tuple(doc["w_max_needed"])
-    res = run("calibrate", str(trace))
+    res = run(capsys, "calibrate", str(trace))
     assert res.returncode == 0 and "covers" in res.stdout
 
 
-def test_cli_calibrate_user_errors(tmp_path: Path) -> None:
+def test_cli_calibrate_user_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "x.csv"
     bad.write_text("a,b\n1,2\n")
     for args in (("calibrate", str(tmp_path / "missing.csv")), ("calibrate", str(bad))):
-        res = run(*args)
+        res = run(capsys, *args)
         assert res.returncode == 2 and "Traceback" not in res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
 
@@ -372,3 +380,72 @@ def test_write_w_max_writes_beside_the_target(tmp_path: Path, monkeypatch: pytes
     (tmp_path / "d").mkdir()
     write_w_max(tmp_path / "d" / "c.toml", [0.01])
     assert [p.name for p in (tmp_path / "d").iterdir()] == ["c.toml"]
+
+
+# --- files read and written as UTF-8 whatever the locale; unreadable files; integer inputs ---------
+
+
+@pytest.fixture
+def ascii_locale():
+    """The C locale's ASCII as the default text encoding (as on a machine without a UTF-8 locale)."""
+    import locale
+
+    saved = locale.setlocale(locale.LC_CTYPE)
+    locale.setlocale(locale.LC_CTYPE, "C")
+    yield
+    locale.setlocale(locale.LC_CTYPE, saved)
+
+
+def test_a_config_with_non_ascii_text_is_updated_under_any_locale(tmp_path: Path, ascii_locale) -> None:
+    path = tmp_path / "c.toml"
+    path.write_bytes("# réglé à la main\n[tuning]\nmu_K = 0.5\n".encode())
+    write_w_max(path, [0.01])
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    assert data["tuning"] == {"mu_K": 0.5} and data["disturbance"] == {"w_max": 0.01}
+
+
+def test_a_non_ascii_field_is_a_bad_number_under_any_locale(tmp_path: Path, ascii_locale) -> None:
+    """Decoded as UTF-8 (not by the locale): the trace reads, and its field is no number."""
+    path = tmp_path / "t.csv"
+    path.write_bytes(
+        (",".join(TRACE_COLUMNS) + "\n" + ",".join(["1.0 µs"] * len(TRACE_COLUMNS)) + "\n").encode()
+    )
+    with pytest.raises(CalibrationError, match="not a number"):
+        load_steps(path)
+
+
+def test_a_non_ascii_header_is_no_trace_under_any_locale(tmp_path: Path, ascii_locale) -> None:
+    path = tmp_path / "other.csv"
+    path.write_bytes("température,k\n1,2\n".encode())
+    with pytest.raises(CalibrationError, match="neither a sim trace nor a flight log"):
+        load_steps(path)
+
+
+def test_invalid_utf8_is_reported_with_the_file(tmp_path: Path) -> None:
+    header = tmp_path / "h.csv"
+    header.write_bytes(b"t,\xff\n")
+    with pytest.raises(CalibrationError, match=r"cannot read .*h\.csv: 'utf-8' codec"):
+        load_steps(header)
+    body = (
+        tmp_path / "b.csv"
+    )  # a trace's header and 16 kB of rows (past a first decoded chunk), then not UTF-8
+    rows = (",".join(["1.0"] * len(TRACE_COLUMNS)) + "\n") * 200
+    body.write_bytes((",".join(TRACE_COLUMNS) + "\n" + rows).encode() + b"\xff,1\n")
+    with pytest.raises(CalibrationError, match=r"cannot read .*b\.csv: 'utf-8' codec"):
+        load_steps(body)
+
+
+def test_an_empty_file_is_neither_a_trace_nor_a_log(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.csv"
+    empty.write_bytes(b"")
+    with pytest.raises(CalibrationError, match="neither a sim trace nor a flight log"):
+        load_steps(empty)
+
+
+def test_integer_inputs_give_the_report_of_their_float_values() -> None:
+    """The report (``flatmpc calibrate --json``) does not depend on the inputs' dtype."""
+    w = np.array([[1, -2, 3, -4, 5, -6], [-2, 4, -1, 3, 0, 7], [0, 1, 2, -9, 1, 1]])
+    as_ints = calibrate(w, 10)
+    as_floats = calibrate(w.astype(float), 10.0)
+    assert json.dumps(as_ints) == json.dumps(as_floats)
+    assert as_ints["max"] == [2.0, 4.0, 3.0, 9.0, 5.0, 7.0] and as_ints["design_w_max"] == [10.0] * 6
