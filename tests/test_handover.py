@@ -66,7 +66,11 @@ def test_a_refused_hand_over_names_both_ends_and_the_way_out(design: TubeDesign,
     held = velocity_slice(design, 0)
     moving = f"moving at (0.400, 0.000, 0.000) m/s (Z holds at most {held:.3f} m/s that way)"
     assert f"starts {moving} and ends {moving}" in check.detail
-    assert "bring the reference to rest at both ends" in check.detail
+    why = (
+        "the take-off hands over and the landing starts at rest, "
+        "and that jump in the error must lie in the tube Z"
+    )
+    assert check.detail.endswith(f": {why}; bring the reference to rest at both ends")
 
 
 def test_a_flight_on_a_moving_reference_never_takes_off(design: TubeDesign, config: Config) -> None:
