@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -451,12 +452,18 @@ def test_ctrl_c_stops_monte_carlo_within_a_second(designs: dict[str, Path], tmp_
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        # as from a terminal: a job started in the background by a non-interactive shell (a CI
+        # script, `cmd &`) inherits SIGINT ignored, and Python then keeps it ignored
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     time.sleep(12.0)  # imports, the design's solver and a few episodes
     assert proc.poll() is None
     os.killpg(proc.pid, signal.SIGINT)
     start = time.monotonic()
     assert proc.stderr is not None
+    if not select.select([proc.stderr], [], [], 10.0)[0]:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("sim printed nothing within 10 s of SIGINT")
     line = proc.stderr.readline()
     stopped = time.monotonic() - start
     out, rest = proc.communicate(timeout=30)
