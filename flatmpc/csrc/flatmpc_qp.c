@@ -253,6 +253,7 @@ static void equality_point(flatmpc_qp *qp, const flatmpc_real *b, int drop_negat
             const flatmpc_real *Ri = COL(qp->R, i);
             w[i] = (b[qp->active[i]] - flatmpc_dot(Ri, w, i)) / Ri[i];
         }
+        qp->objective = FLATMPC_R(0.5) * flatmpc_dot(w, w, q); /* z = J1 w, J1' Hmu J1 = I */
         memset(qp->z, 0, sizeof(qp->z));
         for (int j = 0; j < q; ++j) {
             const flatmpc_real *Jj = COL(qp->J, j);
@@ -277,6 +278,7 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
                       int n_warm, int drop_negative) {
     qp->q = 0;
     qp->iterations = 0;
+    qp->objective = FLATMPC_R(0.0);
     memset(qp->z, 0, sizeof(qp->z));
     memset(qp->is_active, 0, sizeof(qp->is_active));
     for (int k = 0; k < n_warm && qp->q < NZ; ++k) {
@@ -290,8 +292,11 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
     if (qp->q > 0) equality_point(qp, b, drop_negative);
 }
 
-/* The dual active-set iteration from a dual-feasible state (see the file comment). */
-static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b, int max_iter) {
+/* The dual active-set iteration from a dual-feasible state (see the file comment). A step t
+ * along dz = -h raises the objective by t tail (up + t / 2) (z' Hmu dz = up tail by
+ * stationarity, dz' Hmu dz = tail), up the multiplier of p before the step. */
+static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b, int max_iter,
+                                 flatmpc_real cutoff) {
     for (;;) {
         const int p = most_violated(qp, A, b);
         if (p < 0) return FLATMPC_QP_OPTIMAL;
@@ -317,14 +322,16 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
             if (!has_primal && blocking < 0) return FLATMPC_QP_INFEASIBLE;
             const flatmpc_real t = t_full < t_part ? t_full : t_part;
             for (int k = 0; k < q; ++k) qp->u[k] -= t * qp->r[k];
-            up += t;
             if (has_primal) { /* z += t dz with dz = -J2 d2 = -h */
                 primal_direction(qp);
                 for (int i = 0; i < NZ; ++i) qp->z[i] -= t * qp->h[i];
                 slack -= t * tail;
+                qp->objective += t * tail * (up + FLATMPC_R(0.5) * t);
             }
+            up += t;
             if (t_full <= t_part) {
                 add_constraint(qp, p, up);
+                if (qp->objective > cutoff) return FLATMPC_QP_CUTOFF;
                 break;
             }
             drop_constraint(qp, blocking);
@@ -365,14 +372,14 @@ int flatmpc_qp_is_optimal(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_r
 }
 
 flatmpc_qp_status flatmpc_qp_solve(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                   const int *warm, int n_warm, int max_iter) {
+                                   const int *warm, int n_warm, int max_iter, flatmpc_real cutoff) {
     flatmpc_qp_start(qp, A, b, warm, n_warm, 1);
-    return iterate(qp, A, b, max_iter);
+    return iterate(qp, A, b, max_iter, cutoff);
 }
 
 flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                    int max_iter) {
+                                    int max_iter, flatmpc_real cutoff) {
     qp->iterations = 0;
     if (qp->q > 0) equality_point(qp, b, 1);
-    return iterate(qp, A, b, max_iter);
+    return iterate(qp, A, b, max_iter, cutoff);
 }

@@ -24,7 +24,8 @@
 typedef enum {
     FLATMPC_QP_OPTIMAL = 0,
     FLATMPC_QP_ITERATION_LIMIT = 1,
-    FLATMPC_QP_INFEASIBLE = 2    /* the polytope A z <= b is empty (dual unbounded) */
+    FLATMPC_QP_INFEASIBLE = 2,   /* the polytope A z <= b is empty (dual unbounded) */
+    FLATMPC_QP_CUTOFF = 3        /* the dual objective passed the cutoff (a lower bound on the optimum) */
 } flatmpc_qp_status;
 
 /* A (m, n) with unit-norm rows, in G = FLATMPC_ROW_GROUPS groups of consecutive rows that
@@ -54,6 +55,7 @@ typedef struct {
     int active[FLATMPC_NZ];             /* (q,)  indices of the active constraints          */
     flatmpc_real block_min_b[FLATMPC_NC / FLATMPC_SCAN_BLOCK + FLATMPC_ROW_GROUPS]; /* min b per block */
     unsigned char is_active[FLATMPC_NC];/* (m,)  membership flags of the active set         */
+    flatmpc_real objective;             /* 0.5 z' Hmu z = 0.5 ||J1' Hmu z||^2 of the current point */
     int q;                              /* number of active constraints                     */
     int iterations;                     /* add/drop steps of the last solve                 */
 } flatmpc_qp;
@@ -78,14 +80,17 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
                       int n_warm, int drop_negative);
 
 /* Solve from the factor in qp->J; b: (m,). warm: (n_warm,) constraint indices to start from
- * (may be NULL when n_warm == 0). */
+ * (may be NULL when n_warm == 0). Objective cutoff: the dual method's objective 0.5 z' Hmu z
+ * after each added constraint is the dual value at dual-feasible multipliers, a lower bound
+ * on the optimum that never decreases; once it exceeds cutoff (INFINITY: never) the solve
+ * stops with FLATMPC_QP_CUTOFF, z and u at that point (every active row tight, u >= 0). */
 flatmpc_qp_status flatmpc_qp_solve(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                   const int *warm, int n_warm, int max_iter);
+                                   const int *warm, int n_warm, int max_iter, flatmpc_real cutoff);
 
 /* Solve again from the active set and factor already in qp (after flatmpc_qp_start with
  * drop_negative = 0, or after z, u were moved): restores a dual-feasible start first. */
 flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                    int max_iter);
+                                    int max_iter, flatmpc_real cutoff);
 
 /* Sensitivity of the solution on the current active set to a low-rank change of the Hessian,
  * Hmu -> Hmu + delta U'U with U (k, n) row-major, k <= FLATMPC_NX: with M = J2 J2' U' (n, k),

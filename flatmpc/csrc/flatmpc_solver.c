@@ -18,6 +18,14 @@
  * QP is solved at that mu, inside a bracket [lo, hi] with bisection as the safeguard.
  * If y stays above eps_f up to mu_max the ellipsoid cannot be reached: infeasible.
  *
+ * Infeasibility certificate (double build): weak duality of the QCQP gives, for every mu >= 0,
+ *     min { 0.5 z'Hz : A z <= b, ||L z||^2 <= eps_f } >= f(mu) - 0.5 mu eps_f,
+ * f(mu) the QP optimum at mu, while a feasible QCQP has its optimum below U, a bound on 0.5 z'Hz
+ * over the polytope (objective_bound). So a dual lower bound on f(mu) above U + 0.5 mu eps_f
+ * proves infeasibility. The dual QP's objective is such a bound at every added constraint, so the
+ * QP stops there (its cutoff) long before its optimum, where the search at mu_max used to walk
+ * 100-280 active-set steps; the stop is then checked from the data (dual_bound) before it counts.
+ *
  * Warm start (along a trajectory): the last optimal active set, shifted one stage, is put on
  * the offline mu = 0 factor and moved exactly to its mu as above, with no QP iteration and no
  * factorisation; if that point passes the KKT test it is the answer, otherwise the search
@@ -89,6 +97,7 @@
 #define SECULAR_TOL FLATMPC_R(1e-14)
 #define SECULAR_STEP_TOL FLATMPC_R(1e-15)
 #define JACOBI_OFF_TOL FLATMPC_R(1e-28)
+#define CERTIFICATE_TOL 1e-12 /* relative margin of the infeasibility certificate (rounding of a sum) */
 #ifndef FLATMPC_CHECK_PRIMAL_TOL
 #define FLATMPC_CHECK_PRIMAL_TOL 1e-8
 #endif
@@ -142,14 +151,73 @@ static void factor_at(flatmpc_real *J, flatmpc_real mu) {
     }
 }
 
+/* grad += A_W' u: the active rows of ws->qp weighted by their multipliers */
+static void add_active_normals(const flatmpc_qp *qp, flatmpc_real *grad) {
+    for (int k = 0; k < qp->q; ++k) {
+        const int idx = qp->active[k], g = flatmpc_A_group[idx], r0 = flatmpc_A_start[g];
+        const int rows = flatmpc_A_start[g + 1] - r0;
+        for (int e = 0; e < FLATMPC_ROW_NNZ; ++e)
+            grad[flatmpc_A_col[g * FLATMPC_ROW_NNZ + e]] +=
+                qp->u[k] * flatmpc_A_val[FLATMPC_ROW_NNZ * r0 + e * rows + (idx - r0)];
+    }
+}
+
+#ifndef FLATMPC_SINGLE
+/* U >= 0.5 z'Hz for every z of the polytope (eq. 23): 0.5 eig_max(H) ||z||^2 with
+ * ||x*_0|| <= ||x~|| + r_Z and |v_k| bounded by LP duality from vstar_rhs, for each of the N
+ * inputs (codegen.objective_bound_data; the state box only shrinks the polytope). */
+static flatmpc_real objective_bound(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs) {
+    const flatmpc_real x0 = flatmpc_sqrt(flatmpc_dot(x_tilde, x_tilde, NX)) + FLATMPC_Z_RADIUS;
+    flatmpc_real v2 = FLATMPC_R(0.0);
+    for (int k = 0; k < FLATMPC_NU; ++k) {
+        flatmpc_real vk = FLATMPC_R(0.0);
+        for (int s = 2 * k; s < 2 * k + 2; ++s)
+            vk = flatmpc_max(vk, flatmpc_dot(flatmpc_bound_C + s * FLATMPC_NV_ROWS, vstar_rhs, FLATMPC_NV_ROWS) +
+                                     flatmpc_bound_c0[s]);
+        v2 += vk * vk;
+    }
+    return FLATMPC_R(0.5) * FLATMPC_H_EIG_MAX * (x0 * x0 + FLATMPC_HORIZON * v2);
+}
+
+/* A lower bound on the QP optimum at mu from the point and multipliers in ws->qp, from the data:
+ * the Lagrangian l(z) = 0.5 z'(H + mu L'L) z + u'(A_W z - b_W) with u >= 0 has its minimum above
+ * l(z) - 0.5 ||r||^2 / eig_min(H), r = grad l(z); -INFINITY if some u < 0. */
+static flatmpc_real dual_bound(flatmpc_workspace *ws, flatmpc_real mu) {
+    const flatmpc_qp *qp = &ws->qp;
+    flatmpc_real r[NZ], l = FLATMPC_R(0.0);
+    ellipsoid_terms(ws, qp->z);
+    for (int i = 0; i < NZ; ++i) {
+        const flatmpc_real hz = flatmpc_dot(flatmpc_H + i * NZ, qp->z, NZ);
+        l += FLATMPC_R(0.5) * qp->z[i] * hz;
+        r[i] = hz + mu * ws->g[i];
+    }
+    l += FLATMPC_R(0.5) * mu * flatmpc_dot(ws->Lz, ws->Lz, NX);
+    for (int k = 0; k < qp->q; ++k) {
+        if (qp->u[k] < FLATMPC_R(0.0)) return -INFINITY;
+        l += qp->u[k] * (flatmpc_row_dot(&A_ROWS, qp->active[k], qp->z) - ws->b[qp->active[k]]);
+    }
+    add_active_normals(qp, r);
+    return l - FLATMPC_R(0.5) * flatmpc_dot(r, r, NZ) / FLATMPC_H_EIG_MIN;
+}
+#endif
+
 /* Solve the QP at mu, warm-started from ws->search_active (or, with resume, from the active
  * set and factor already in ws->qp); on success store the new active set in
- * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. */
-static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, int resume, flatmpc_real *y) {
+ * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. FLATMPC_QP_CUTOFF: the QP's dual
+ * bound proved the QCQP infeasible (file comment). */
+static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmpc_real eps_f, int resume,
+                                  flatmpc_real *y) {
     flatmpc_qp *qp = &ws->qp;
     const int max_iter = qp_allowance(ws);
     qp->iterations = 0;
     if (max_iter == 0) return FLATMPC_QP_ITERATION_LIMIT;
+#ifndef FLATMPC_SINGLE
+    const flatmpc_real threshold = ws->objective_bound + FLATMPC_R(0.5) * mu * eps_f;
+    const flatmpc_real cutoff = threshold * (FLATMPC_R(1.0) + CERTIFICATE_TOL);
+#else
+    const flatmpc_real cutoff = INFINITY; /* float: at its mu cap U is most of the cutoff */
+    (void)eps_f;
+#endif
     ws->spent += FLATMPC_QP_SOLVE_COST;
     if (resume) {
         /* factor and active set left by predict() at mu = 0 */
@@ -158,10 +226,17 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, int re
     } else {
         factor_at(qp->J, mu);
     }
-    const flatmpc_qp_status st =
-        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter)
+    flatmpc_qp_status st =
+        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter, cutoff)
                : flatmpc_qp_solve(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active,
-                                  max_iter);
+                                  max_iter, cutoff);
+#ifndef FLATMPC_SINGLE
+    if (st == FLATMPC_QP_CUTOFF && !(dual_bound(ws, mu) > cutoff)) { /* not proved: finish the QP */
+        const int steps = qp->iterations;
+        st = flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter - steps, INFINITY);
+        qp->iterations += steps;
+    }
+#endif
     ws->spent += qp->iterations;
     if (st != FLATMPC_QP_OPTIMAL) return st;
     memcpy(ws->search_active, qp->active, sizeof(int) * (size_t)qp->q);
@@ -283,6 +358,7 @@ static int status_of_qp(flatmpc_qp_status st) {
         case FLATMPC_QP_OPTIMAL: return FLATMPC_OPTIMAL;
         case FLATMPC_QP_ITERATION_LIMIT: return FLATMPC_ITERATION_LIMIT;
         case FLATMPC_QP_INFEASIBLE: return FLATMPC_INFEASIBLE;
+        case FLATMPC_QP_CUTOFF: return FLATMPC_INFEASIBLE; /* the certificate of solve_at */
         default: return FLATMPC_NUMERICAL_FAILURE;
     }
 }
@@ -311,7 +387,7 @@ static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu,
     int lo_known = 0;
     for (sol->qp_solves = 0; sol->qp_solves < FLATMPC_MU_MAX_EVALS;) {
         flatmpc_real y = FLATMPC_R(0.0);
-        const flatmpc_qp_status st = solve_at(ws, mu, resume && sol->qp_solves == 0, &y);
+        const flatmpc_qp_status st = solve_at(ws, mu, eps_f, resume && sol->qp_solves == 0, &y);
         sol->qp_solves += 1;
         sol->iterations += ws->qp.iterations;
         if (st != FLATMPC_QP_OPTIMAL) return status_of_qp(st);
@@ -365,12 +441,8 @@ static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *s
         if (qp->u[k] < FLATMPC_R(0.0)) dual = flatmpc_max(dual, -qp->u[k]);
         const flatmpc_real s = flatmpc_row_dot(&A_ROWS, idx, z) - ws->b[idx];
         complementarity = flatmpc_max(complementarity, flatmpc_fabs(s) * qp->u[k] / scale);
-        const int g = flatmpc_A_group[idx], r0 = flatmpc_A_start[g];
-        const int rows = flatmpc_A_start[g + 1] - r0;
-        for (int e = 0; e < FLATMPC_ROW_NNZ; ++e)
-            grad[flatmpc_A_col[g * FLATMPC_ROW_NNZ + e]] +=
-                qp->u[k] * flatmpc_A_val[FLATMPC_ROW_NNZ * r0 + e * rows + (idx - r0)];
     }
+    add_active_normals(qp, grad);
     for (int i = 0; i < NZ; ++i) dual = flatmpc_max(dual, flatmpc_fabs(grad[i]) / scale);
 
     sol->primal_residual = primal;
@@ -531,6 +603,9 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
     flatmpc_real *res[1] = {ws->b};
     if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return;
     flatmpc_qp_prepare(&ws->qp, &A_ROWS, ws->b);
+#ifndef FLATMPC_SINGLE
+    ws->objective_bound = objective_bound(x_tilde, vstar_rhs);
+#endif
 
     /* Warm only after a solve with the ellipsoid inactive: when it was active, mu and the active
      * set moved between steps so much (measured along closed-loop runs) that the cold search,

@@ -101,6 +101,7 @@ typedef struct {
 typedef struct {
     flatmpc_qp qp;                          /* active-set state of the inner QP            */
     flatmpc_real b[FLATMPC_NC];                   /* constraint right-hand side for this solve   */
+    flatmpc_real objective_bound;                 /* U >= 0.5 z'Hz on the polytope (double only) */
     flatmpc_real Lz[FLATMPC_NX];                  /* L z (6,)                                    */
     flatmpc_real g[FLATMPC_NZ];                   /* L' L z (n,)                                 */
     flatmpc_real M[FLATMPC_NX * FLATMPC_NZ];      /* J2 J2' L' (n, 6) by columns: z's sensitivity  */
