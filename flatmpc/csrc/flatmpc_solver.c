@@ -432,8 +432,11 @@ static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *s
 
     /* stationarity: H z + A_W' u + mu L'L z, relative to the largest of its terms */
     flatmpc_real grad[NZ], scale = FLATMPC_R(1.0), dual = FLATMPC_R(0.0);
+    sol->objective = FLATMPC_R(0.0);
     for (int i = 0; i < NZ; ++i) {
-        grad[i] = flatmpc_dot(flatmpc_H + i * NZ, z, NZ) + sol->mu * ws->g[i];
+        const flatmpc_real hz = flatmpc_dot(flatmpc_H + i * NZ, z, NZ);
+        sol->objective += FLATMPC_R(0.5) * z[i] * hz;
+        grad[i] = hz + sol->mu * ws->g[i];
         scale = flatmpc_max(scale, flatmpc_fabs(grad[i]));
     }
     for (int k = 0; k < qp->q; ++k) {
@@ -447,8 +450,6 @@ static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *s
 
     sol->primal_residual = primal;
     sol->dual_residual = dual;
-    sol->objective = FLATMPC_R(0.0);
-    for (int i = 0; i < NZ; ++i) sol->objective += FLATMPC_R(0.5) * z[i] * flatmpc_dot(flatmpc_H + i * NZ, z, NZ);
     const flatmpc_real primal_tol = FLATMPC_R(FLATMPC_CHECK_PRIMAL_TOL);
     const flatmpc_real dual_tol = FLATMPC_R(FLATMPC_CHECK_DUAL_TOL);
     const int ok = primal <= primal_tol && dual <= dual_tol && complementarity <= dual_tol && isfinite(sol->objective);
