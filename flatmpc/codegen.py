@@ -302,7 +302,10 @@ def objective_bound_data(qp: CondensedQCQP) -> tuple[Array, Array, float, float,
         C[2 * k + (sign < 0)] = lam @ qp.Bp[rows, NX:]
         c0[2 * k + (sign < 0)] = lam @ qp.b0[rows]
     A_z, b_z = qp.A[: qp.m_z, :NX], qp.b0[: qp.m_z]
-    box = [-optimize.linprog(-d, A_ub=A_z, b_ub=b_z, bounds=(None, None)).fun for d in np.vstack([np.eye(NX), -np.eye(NX)])]
+    box = [
+        -optimize.linprog(-d, A_ub=A_z, b_ub=b_z, bounds=(None, None)).fun
+        for d in np.vstack([np.eye(NX), -np.eye(NX)])
+    ]
     r_z = float(np.linalg.norm(np.maximum(box[:NX], box[NX:]))) * (1.0 + 1e-9)
     eig = np.linalg.eigvalsh(qp.H)
     return C, c0, r_z, float(eig[0]) * (1.0 - 1e-9), float(eig[-1]) * (1.0 + 1e-9)
@@ -345,11 +348,12 @@ def _data_header(qp: CondensedQCQP, rows: RowGroups) -> str:
         _c_array("flatmpc_real", "flatmpc_Z_CinvT", CinvT),
         _c_array("flatmpc_real", "flatmpc_Z_ginv", 1.0 / np.linalg.norm(Zg, axis=1)),
         "#endif\n",
-        "/* the infeasibility certificate (codegen.objective_bound_data; left out of a float build):\n"
-        " * ||x*_0|| <= ||x~|| + Z_RADIUS, +-v_k <= bound_C[2k or 2k+1] . vstar_rhs + bound_c0 (6, NV_ROWS),\n"
-        " * the extreme eigenvalues of H */\n",
-        "#ifndef FLATMPC_SINGLE\n",
-        f"#define FLATMPC_Z_RADIUS {r_z!r}\n#define FLATMPC_H_EIG_MIN {eig_min!r}\n#define FLATMPC_H_EIG_MAX {eig_max!r}\n",
+        "/* the infeasibility certificate (codegen.objective_bound_data; left out of a float build\n"
+        " * and by -DFLATMPC_NO_CERTIFICATE): ||x*_0|| <= ||x~|| + Z_RADIUS, +-v_k <= bound_C[2k or\n"
+        " * 2k+1] . vstar_rhs + bound_c0 (6, NV_ROWS), the extreme eigenvalues of H */\n",
+        "#if !defined(FLATMPC_SINGLE) && !defined(FLATMPC_NO_CERTIFICATE)\n#define FLATMPC_CERTIFICATE\n",
+        f"#define FLATMPC_Z_RADIUS {r_z!r}\n",
+        f"#define FLATMPC_H_EIG_MIN {eig_min!r}\n#define FLATMPC_H_EIG_MAX {eig_max!r}\n",
         _c_array("flatmpc_real", "flatmpc_bound_C", bound_C),
         _c_array("flatmpc_real", "flatmpc_bound_c0", bound_c0),
         "#endif\n",

@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from flatmpc.bench import run_benchmark
-from flatmpc.codegen import STATIC_LIB, build, generate, mu_factor, z_rows_reduced
+from flatmpc.codegen import STATIC_LIB, build, generate, mu_factor, objective_bound_data, z_rows_reduced
 from flatmpc.errors import SolverUnavailableError
 from flatmpc.mpc import CondensedQCQP, MpcSolution, build_condensed
+from flatmpc.sets import Polytope
 from flatmpc.solvers import resolve_library
 from flatmpc.solvers.arbiter import ExactReference
 from flatmpc.solvers.compiled import CompiledSolver, SolverInputError
@@ -161,6 +162,43 @@ def test_states_near_the_feasibility_boundary(
             ref = reference.solve(radius * u, rhs, eps_f)
             sol = solver.solve(radius * u, rhs, eps_f, warm=False)
             assert disagreement(sol, ref) is None, f"x~ = {(radius * u).tolist()}: {disagreement(sol, ref)}"
+
+
+def test_objective_bound_covers_the_polytope(qp: CondensedQCQP, design: TubeDesign) -> None:
+    """The ingredients of U >= 0.5 z'Hz on the polytope (the infeasibility certificate) against the
+    sets themselves: the input bounds against V*'s support, r_Z against Z's, H's spectrum."""
+    C, c0, r_z, eig_min, eig_max = objective_bound_data(qp)
+    for rhs in (design.V_star.b, 0.5 * design.V_star.b):  # any runtime right-hand side
+        v_star = Polytope(design.V_star.A, rhs)  # no vertices: support by LP
+        directions = [sign * np.eye(3)[k] for k in range(3) for sign in (1.0, -1.0)]  # rows 2k, 2k + 1
+        for row, d in enumerate(directions):
+            assert C[row] @ rhs + c0[row] >= float(v_star.support(d)[0]) - 1e-12
+    z_box = [float(design.Z.support(d)[0]) for d in np.vstack([np.eye(6), -np.eye(6)])]
+    assert r_z >= np.linalg.norm(np.maximum(z_box[:6], z_box[6:]))
+    eig = np.linalg.eigvalsh(qp.H)
+    assert eig_min <= eig[0] and eig_max >= eig[-1]
+
+
+def test_infeasibility_certificate_agrees_and_shortens_the_proof(
+    qp: CondensedQCQP, solver: CompiledSolver, reference: ExactReference, design: TubeDesign, tmp_path: Path
+) -> None:
+    """With and without the certificate (-DFLATMPC_NO_CERTIFICATE) the statuses agree with each
+    other and with the arbiter, on random states and just outside the boundary; the certificate
+    proves the clearly infeasible states in fewer active-set steps."""
+    generate(qp, tmp_path)
+    build(tmp_path, defines=("FLATMPC_NO_CERTIFICATE",))
+    plain = CompiledSolver(tmp_path, qp)
+    rhs, eps_f = design.V_star.b, design.eps_f
+    rng = np.random.default_rng(21)
+    steps = {"certificate": 0, "plain": 0}
+    for x in random_states(rng, 150) * 1.5:
+        sol, ref = solver.solve(x, rhs, eps_f, warm=False), plain.solve(x, rhs, eps_f, warm=False)
+        assert sol.status == ref.status, f"x~ = {x.tolist()}"
+        if sol.status is SolveStatus.INFEASIBLE:
+            assert reference.solve(x, rhs, eps_f).status is SolveStatus.INFEASIBLE, f"x~ = {x.tolist()}"
+            steps["certificate"] += sol.iterations
+            steps["plain"] += ref.iterations
+    assert steps["plain"] > 0 and steps["certificate"] < 0.8 * steps["plain"]
 
 
 @pytest.mark.parametrize("mu_over_scale", [0.0, 1e-6, 1e-2, 1.0, 1e3, 1e8])

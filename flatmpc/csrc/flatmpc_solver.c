@@ -18,7 +18,7 @@
  * QP is solved at that mu, inside a bracket [lo, hi] with bisection as the safeguard.
  * If y stays above eps_f up to mu_max the ellipsoid cannot be reached: infeasible.
  *
- * Infeasibility certificate (double build): weak duality of the QCQP gives, for every mu >= 0,
+ * Infeasibility certificate (double build; -DFLATMPC_NO_CERTIFICATE leaves it out): weak duality of the QCQP gives, for every mu >= 0,
  *     min { 0.5 z'Hz : A z <= b, ||L z||^2 <= eps_f } >= f(mu) - 0.5 mu eps_f,
  * f(mu) the QP optimum at mu, while a feasible QCQP has its optimum below U, a bound on 0.5 z'Hz
  * over the polytope (objective_bound). So a dual lower bound on f(mu) above U + 0.5 mu eps_f
@@ -162,7 +162,7 @@ static void add_active_normals(const flatmpc_qp *qp, flatmpc_real *grad) {
     }
 }
 
-#ifndef FLATMPC_SINGLE
+#ifdef FLATMPC_CERTIFICATE
 /* U >= 0.5 z'Hz for every z of the polytope (eq. 23): 0.5 eig_max(H) ||z||^2 with
  * ||x*_0|| <= ||x~|| + r_Z and |v_k| bounded by LP duality from vstar_rhs, for each of the N
  * inputs (codegen.objective_bound_data; the state box only shrinks the polytope). */
@@ -211,11 +211,10 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
     const int max_iter = qp_allowance(ws);
     qp->iterations = 0;
     if (max_iter == 0) return FLATMPC_QP_ITERATION_LIMIT;
-#ifndef FLATMPC_SINGLE
-    const flatmpc_real threshold = ws->objective_bound + FLATMPC_R(0.5) * mu * eps_f;
-    const flatmpc_real cutoff = threshold * (FLATMPC_R(1.0) + CERTIFICATE_TOL);
-#else
-    const flatmpc_real cutoff = INFINITY; /* float: at its mu cap U is most of the cutoff */
+#ifdef FLATMPC_CERTIFICATE
+    const flatmpc_real cutoff = (ws->objective_bound + FLATMPC_R(0.5) * mu * eps_f) * (FLATMPC_R(1.0) + CERTIFICATE_TOL);
+#else /* no certificate (float: at its mu cap U would be most of the cutoff) */
+    const flatmpc_real cutoff = INFINITY;
     (void)eps_f;
 #endif
     ws->spent += FLATMPC_QP_SOLVE_COST;
@@ -230,7 +229,7 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
         resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter, cutoff)
                : flatmpc_qp_solve(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active,
                                   max_iter, cutoff);
-#ifndef FLATMPC_SINGLE
+#ifdef FLATMPC_CERTIFICATE
     if (st == FLATMPC_QP_CUTOFF && !(dual_bound(ws, mu) > cutoff)) { /* not proved: finish the QP */
         const int steps = qp->iterations;
         st = flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter - steps, INFINITY);
@@ -604,7 +603,7 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
     flatmpc_real *res[1] = {ws->b};
     if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return;
     flatmpc_qp_prepare(&ws->qp, &A_ROWS, ws->b);
-#ifndef FLATMPC_SINGLE
+#ifdef FLATMPC_CERTIFICATE
     ws->objective_bound = objective_bound(x_tilde, vstar_rhs);
 #endif
 
