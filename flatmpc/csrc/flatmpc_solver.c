@@ -508,32 +508,30 @@ static void gram_solve(const int *active, int q, const flatmpc_real *c, flatmpc_
     }
 }
 
-/* The Z row (outside active[0:q]) with the largest violation g_i' y - b_i = a_i' x - b_i
- * (x = C^{-T} y) as a distance in y, or -1 if none exceeds Z_GUESS_TOL; *slack <- its violation.
- * Reads the unit rows group by group (flatmpc_rows layout, as origin_is_optimal). */
-static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q,
+/* The Z row of row group g (outside active[0:q]) with the largest violation g_i' y - b_i =
+ * a_i' x - b_i (x = C^{-T} y) as a distance in y, or -1 if none exceeds Z_GUESS_TOL; *slack <- its
+ * violation. Reads the unit rows of the group (flatmpc_rows layout, as origin_is_optimal). */
+static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q, int g,
                            flatmpc_real *slack) {
     flatmpc_real x[NX];
     for (int i = 0; i < NX; ++i) x[i] = flatmpc_dot(flatmpc_Z_CinvT + i * NX, y, NX);
     int p = -1;
     flatmpc_real worst = Z_GUESS_TOL;
-    for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
-        const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
-        const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
-        const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0;
-        flatmpc_real xg[FLATMPC_ROW_NNZ];
-        for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) xg[k] = x[col[k]];
-        for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
-            flatmpc_real s = -b[r0 + r];
-            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows + r] * xg[k];
-            if (s * flatmpc_Z_ginv[r0 + r] <= worst) continue;
-            int in_active = 0;
-            for (int k = 0; k < q; ++k) in_active |= active[k] == r0 + r;
-            if (in_active) continue;
-            worst = s * flatmpc_Z_ginv[r0 + r];
-            *slack = s;
-            p = r0 + r;
-        }
+    const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
+    const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
+    const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0;
+    flatmpc_real xg[FLATMPC_ROW_NNZ];
+    for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) xg[k] = x[col[k]];
+    for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
+        flatmpc_real s = -b[r0 + r];
+        for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows + r] * xg[k];
+        if (s * flatmpc_Z_ginv[r0 + r] <= worst) continue;
+        int in_active = 0;
+        for (int k = 0; k < q; ++k) in_active |= active[k] == r0 + r;
+        if (in_active) continue;
+        worst = s * flatmpc_Z_ginv[r0 + r];
+        *slack = s;
+        p = r0 + r;
     }
     return p;
 }
@@ -542,14 +540,19 @@ static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const i
  * x*_0: min 0.5 x' P0 x s.t. a_i' x <= b_i, and in y = C' x (P0 = C C') to the projection of
  * 0 onto {g_i' y <= b_i} (flatmpc_data.h). The dual active-set method in these 6 dimensions
  * (Gram matrix refactored at each step, q <= 6) finds its active set for a few hundred flops
- * per step, where the full QP walks the same facets of Z on its (n, n) factor. Writes the
+ * per step, where the full QP walks the same facets of Z on its (n, n) factor. Z is a product
+ * of one polygon per axis and P0 is block diagonal in the same axes (the cost of eq. 22 is the
+ * same per axis; codegen.z_rows_reduced), so the projection splits into one per row group: the
+ * groups are visited in turn, each step reading the rows of one axis only (were the axes
+ * coupled, the guess would only be poorer: the full QP starts from it). Writes the
  * active rows into active and returns their number: only a start, the full QP decides. */
 static int z_guess(const flatmpc_real *b, int *active) {
     flatmpc_real y[NX] = {FLATMPC_R(0.0)}, u[NX], r[NX], c[NX], dz[NX];
-    int q = 0;
+    int q = 0, g = 0;
     for (int step = 0; step < Z_GUESS_MAX_STEPS;) {
         flatmpc_real slack;
-        const int p = z_most_violated(b, y, active, q, &slack);
+        const int p = z_most_violated(b, y, active, q, g, &slack);
+        if (p < 0 && flatmpc_A_start[++g] < FLATMPC_Z_ROWS) continue;
         if (p < 0) return q;
         const flatmpc_real *gp = flatmpc_Z_g + p * NX;
         flatmpc_real up = FLATMPC_R(0.0);
