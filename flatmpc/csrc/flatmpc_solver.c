@@ -463,14 +463,16 @@ static int origin_is_optimal(const flatmpc_real *x_tilde, const flatmpc_real *vs
     for (int i = 0; i < FLATMPC_NV_ROWS; ++i)
         if (!(vstar_rhs[i] >= FLATMPC_R(0.0))) return 0;
     /* group by group (flatmpc_rows layout, as flatmpc_row_dot); the columns of a Z row are < NX,
-     * so x~ stands in for z */
+     * so x~ padded with zeros stands in for z (a group may also hold rows on later columns) */
+    flatmpc_real z[NZ] = {FLATMPC_R(0.0)};
+    memcpy(z, x_tilde, sizeof(flatmpc_real) * NX);
     for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
         const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
         const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
         for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
             const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0 + r;
             flatmpc_real s = flatmpc_Z_b[r0 + r];
-            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows] * x_tilde[col[k]];
+            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows] * z[col[k]];
             if (s < FLATMPC_R(0.0)) return 0;
         }
     }
@@ -513,7 +515,7 @@ static void gram_solve(const int *active, int q, const flatmpc_real *c, flatmpc_
  * violation. Reads the unit rows of the group (flatmpc_rows layout, as origin_is_optimal). */
 static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q, int g,
                            flatmpc_real *slack) {
-    flatmpc_real x[NX];
+    flatmpc_real x[NZ] = {FLATMPC_R(0.0)}; /* x*_0, padded: the group may hold later columns */
     for (int i = 0; i < NX; ++i) x[i] = flatmpc_dot(flatmpc_Z_CinvT + i * NX, y, NX);
     int p = -1;
     flatmpc_real worst = Z_GUESS_TOL;
