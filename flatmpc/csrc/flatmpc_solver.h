@@ -10,7 +10,8 @@
  * mu >= 0 of the ellipsoid, found by a search on mu over warm-started dual active-set QPs
  * (flatmpc_qp.h) with an exact rank-6 update of mu on a fixed active set. Every returned point is checked against the original
  * data (primal feasibility incl. the ellipsoid, stationarity, complementarity) before it is
- * reported optimal.
+ * reported optimal; INFEASIBLE comes from the search reaching the multiplier cap or, in a double
+ * build, from a weak-duality certificate checked likewise (flatmpc_solver.c).
  *
  * Implemented by flatmpc_api.c (sizes, budget, input checks, timer: shared by both generated
  * solvers) over flatmpc_solver.c (this core) or flatmpc_casadi_solver.c (CasADi's solver).
