@@ -35,6 +35,70 @@
 /* column j of the column-major (n, n) matrix M */
 #define COL(M, j) ((M) + (size_t)(j) * NZ)
 
+#ifdef FLATMPC_LOWRANK
+#define NX FLATMPC_NX
+/* K <- the Cholesky factor of I / mu + S (lower, row-major) */
+static void lowrank_refresh(flatmpc_qp *qp) {
+    flatmpc_real *K = qp->K;
+    memcpy(K, qp->S, sizeof(qp->K));
+    for (int a = 0; a < NX; ++a) K[a * NX + a] += FLATMPC_R(1.0) / qp->mu;
+    for (int i = 0; i < NX; ++i)
+        for (int j = 0; j <= i; ++j) {
+            flatmpc_real v = K[i * NX + j];
+            for (int k = 0; k < j; ++k) v -= K[i * NX + k] * K[j * NX + k];
+            K[i * NX + j] = i == j ? flatmpc_sqrt(flatmpc_max(v, FLATMPC_R(0.0))) : v / K[j * NX + j];
+        }
+}
+
+/* x <- K^{-1} x (6,) */
+static void lowrank_solve(const flatmpc_qp *qp, flatmpc_real *x) {
+    const flatmpc_real *K = qp->K;
+    for (int i = 0; i < NX; ++i) {
+        for (int k = 0; k < i; ++k) x[i] -= K[i * NX + k] * x[k];
+        x[i] /= K[i * NX + i];
+    }
+    for (int i = NX - 1; i >= 0; --i) {
+        for (int k = i + 1; k < NX; ++k) x[i] -= K[k * NX + i] * x[k];
+        x[i] /= K[i * NX + i];
+    }
+}
+
+/* S += sign e e', M += sign J_j e' for e = E[j]: row j joins (+1) or leaves (-1) the null space */
+static void lowrank_rank1(flatmpc_qp *qp, int j, flatmpc_real sign) {
+    const flatmpc_real *e = qp->E + j * NX, *Jj = COL(qp->J, j);
+    for (int a = 0; a < NX; ++a) {
+        const flatmpc_real se = sign * e[a];
+        for (int c = 0; c < NX; ++c) qp->S[a * NX + c] += se * e[c];
+        flatmpc_real *Ma = qp->M + a * NZ;
+        for (int i = 0; i < NZ; ++i) Ma[i] += se * Jj[i];
+    }
+    lowrank_refresh(qp);
+}
+
+/* S, M from scratch on the current active set */
+static void lowrank_full(flatmpc_qp *qp) {
+    memset(qp->S, 0, sizeof(qp->S));
+    memset(qp->M, 0, sizeof(qp->M));
+    for (int j = qp->q; j < NZ; ++j) {
+        const flatmpc_real *e = qp->E + j * NX, *Jj = COL(qp->J, j);
+        for (int a = 0; a < NX; ++a) {
+            for (int c = 0; c < NX; ++c) qp->S[a * NX + c] += e[a] * e[c];
+            flatmpc_real *Ma = qp->M + a * NZ;
+            for (int i = 0; i < NZ; ++i) Ma[i] += e[a] * Jj[i];
+        }
+    }
+    lowrank_refresh(qp);
+}
+
+static void lowrank_ensure_e(flatmpc_qp *qp, const flatmpc_real *L) {
+    qp->L = L;
+    if (qp->e_valid) return;
+    for (int j = 0; j < NZ; ++j)
+        for (int k = 0; k < NX; ++k) qp->E[j * NX + k] = flatmpc_dot(COL(qp->J, j), L + k * NZ, NZ);
+    qp->e_valid = 1;
+}
+#endif
+
 flatmpc_real flatmpc_dot(const flatmpc_real *x, const flatmpc_real *y, int len) {
     flatmpc_real s0 = FLATMPC_R(0.0), s1 = FLATMPC_R(0.0), s2 = FLATMPC_R(0.0), s3 = FLATMPC_R(0.0);
     int i = 0;
@@ -157,12 +221,23 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
 /* h <- J2 d[q:n] = J2 J2' a (n,): minus the primal direction of the constraint in d */
 static void primal_direction(flatmpc_qp *qp) {
     flatmpc_real h[NZ] = {FLATMPC_R(0.0)}; /* local: no aliasing with J, kept in registers */
+#ifdef FLATMPC_LOWRANK
+#endif
     for (int j = qp->q; j < NZ; ++j) {
         const flatmpc_real *Jj = COL(qp->J, j);
         const flatmpc_real c = qp->d[j];
         for (int i = 0; i < NZ; ++i) h[i] += c * Jj[i];
     }
     memcpy(qp->h, h, sizeof(h));
+#ifdef FLATMPC_LOWRANK
+    if (qp->mu > FLATMPC_R(0.0)) { /* ht = h + M dw = J2 d~2 */
+        for (int k = 0; k < NX; ++k) {
+            const flatmpc_real *Mk = qp->M + k * NZ, c = qp->dw[k];
+            for (int i = 0; i < NZ; ++i) h[i] += c * Mk[i];
+        }
+        memcpy(qp->ht, h, sizeof(h));
+    }
+#endif
 }
 
 /* Append constraint `index` with d = J' a and h = J2 d[q:n] already computed: one Householder
@@ -188,6 +263,15 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
             const flatmpc_real c = beta * v[j];
             for (int i = 0; i < NZ; ++i) Jj[i] -= c * w[i];
         }
+#ifdef FLATMPC_LOWRANK
+        if (qp->e_valid) { /* E[q:n] <- (I - beta v v') E[q:n], E = J' L' */
+            flatmpc_real t[NX] = {FLATMPC_R(0.0)};
+            for (int j = q; j < NZ; ++j)
+                for (int k = 0; k < NX; ++k) t[k] += v[j] * qp->E[j * NX + k];
+            for (int j = q; j < NZ; ++j)
+                for (int k = 0; k < NX; ++k) qp->E[j * NX + k] -= beta * v[j] * t[k];
+        }
+#endif
         d[q] = alpha;
         for (int j = q + 1; j < NZ; ++j) d[j] = FLATMPC_R(0.0);
     }
@@ -195,12 +279,18 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
         flatmpc_real *Jq = COL(qp->J, q);
         for (int i = 0; i < NZ; ++i) Jq[i] = -Jq[i];
         d[q] = -d[q];
+#ifdef FLATMPC_LOWRANK
+        for (int k = 0; k < NX; ++k) qp->E[q * NX + k] = -qp->E[q * NX + k];
+#endif
     }
     memcpy(COL(qp->R, q), d, sizeof(flatmpc_real) * (size_t)(q + 1));
     qp->active[q] = index;
     qp->u[q] = multiplier;
     qp->is_active[index] = 1;
     qp->q = q + 1;
+#ifdef FLATMPC_LOWRANK
+    if (qp->mu > FLATMPC_R(0.0)) lowrank_rank1(qp, q, -FLATMPC_R(1.0));
+#endif
 }
 
 /* Remove the k-th active constraint: delete column k of R and restore the triangle with row
@@ -225,14 +315,25 @@ static void drop_constraint(flatmpc_qp *qp, int k) {
             Rc[j + 1] = -s * x + c * y;
         }
         rotate_columns(COL(qp->J, j), COL(qp->J, j + 1), c, s);
+#ifdef FLATMPC_LOWRANK
+        for (int k = 0; k < NX; ++k) {
+            flatmpc_real *e = qp->E + j * NX;
+            const flatmpc_real x = e[k], y = e[NX + k];
+            e[k] = c * x + s * y;
+            e[NX + k] = -s * x + c * y;
+        }
+#endif
     }
     qp->q = q - 1;
+#ifdef FLATMPC_LOWRANK
+    if (qp->mu > FLATMPC_R(0.0)) lowrank_rank1(qp, q - 1, FLATMPC_R(1.0));
+#endif
 }
 
-/* r <- R^{-1} d[0:q]  (upper triangular back substitution) */
-static void solve_r(flatmpc_qp *qp) {
+/* r <- R^{-1} src[0:q]  (upper triangular back substitution) */
+static void solve_r(flatmpc_qp *qp, const flatmpc_real *src) {
     flatmpc_real *restrict r = qp->r;
-    memcpy(r, qp->d, sizeof(flatmpc_real) * (size_t)qp->q);
+    memcpy(r, src, sizeof(flatmpc_real) * (size_t)qp->q);
     for (int i = qp->q - 1; i >= 0; --i) { /* column-oriented: contiguous axpys on R[:, i] */
         const flatmpc_real *restrict Ri = COL(qp->R, i);
         const flatmpc_real ri = r[i] / Ri[i];
@@ -253,13 +354,36 @@ static void equality_point(flatmpc_qp *qp, const flatmpc_real *b, int drop_negat
             const flatmpc_real *Ri = COL(qp->R, i);
             w[i] = (b[qp->active[i]] - flatmpc_dot(Ri, w, i)) / Ri[i];
         }
-        qp->objective = FLATMPC_R(0.5) * flatmpc_dot(w, w, q); /* z = J1 w, J1' Hmu J1 = I */
-        memset(qp->z, 0, sizeof(qp->z));
-        for (int j = 0; j < q; ++j) {
-            const flatmpc_real *Jj = COL(qp->J, j);
-            for (int i = 0; i < NZ; ++i) qp->z[i] += w[j] * Jj[i];
+#ifdef FLATMPC_LOWRANK
+        if (qp->mu > FLATMPC_R(0.0)) { /* z = J1 wb - J2 E2 w6, u = -R^{-1} (wb + E1 w6) */
+            flatmpc_real w6[NX] = {FLATMPC_R(0.0)}, coef[NZ];
+            for (int j = 0; j < q; ++j)
+                for (int k = 0; k < NX; ++k) w6[k] += qp->E[j * NX + k] * w[j];
+            lowrank_solve(qp, w6);
+            for (int j = 0; j < q; ++j) coef[j] = w[j] + flatmpc_dot(qp->E + j * NX, w6, NX);
+            memset(qp->z, 0, sizeof(qp->z));
+            for (int j = 0; j < q; ++j) {
+                const flatmpc_real *Jj = COL(qp->J, j);
+                for (int i = 0; i < NZ; ++i) qp->z[i] += w[j] * Jj[i];
+            }
+            for (int k = 0; k < NX; ++k) {
+                const flatmpc_real *Mk = qp->M + k * NZ;
+                for (int i = 0; i < NZ; ++i) qp->z[i] -= w6[k] * Mk[i];
+            }
+            solve_r(qp, coef);
+            qp->objective = FLATMPC_R(0.0); /* 0.5 z' Hmu z = -0.5 u' b_W */
+            for (int i = 0; i < q; ++i) qp->objective += FLATMPC_R(0.5) * qp->r[i] * b[qp->active[i]];
+        } else
+#endif
+        {
+            qp->objective = FLATMPC_R(0.5) * flatmpc_dot(w, w, q); /* z = J1 w, J1' Hmu J1 = I */
+            memset(qp->z, 0, sizeof(qp->z));
+            for (int j = 0; j < q; ++j) {
+                const flatmpc_real *Jj = COL(qp->J, j);
+                for (int i = 0; i < NZ; ++i) qp->z[i] += w[j] * Jj[i];
+            }
+            solve_r(qp, qp->d);
         }
-        solve_r(qp);
         int worst = -1;
         flatmpc_real most_negative = FLATMPC_R(0.0);
         for (int i = 0; i < q; ++i) {
@@ -279,6 +403,10 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
     qp->q = 0;
     qp->iterations = 0;
     qp->objective = FLATMPC_R(0.0);
+#ifdef FLATMPC_LOWRANK
+    qp->mu = FLATMPC_R(0.0);
+    qp->e_valid = 0;
+#endif
     memset(qp->z, 0, sizeof(qp->z));
     memset(qp->is_active, 0, sizeof(qp->is_active));
     for (int k = 0; k < n_warm && qp->q < NZ; ++k) {
@@ -306,10 +434,25 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
         for (;;) {
             if (++qp->iterations > max_iter) return FLATMPC_QP_ITERATION_LIMIT;
             project(qp, A, p);
-            solve_r(qp);
             const int q = qp->q;
-            const flatmpc_real tail = flatmpc_dot(qp->d + q, qp->d + q, NZ - q); /* ||J2' a_p||^2 */
-            const int has_primal = tail > QP_DEPENDENT_TOL * flatmpc_dot(qp->d, qp->d, NZ);
+            const flatmpc_real tail0 = flatmpc_dot(qp->d + q, qp->d + q, NZ - q); /* ||J2' a_p||^2 */
+            const int has_primal = tail0 > QP_DEPENDENT_TOL * flatmpc_dot(qp->d, qp->d, NZ);
+            flatmpc_real tail = tail0;
+#ifdef FLATMPC_LOWRANK
+            if (qp->mu > FLATMPC_R(0.0)) { /* the low-rank step (flatmpc_qp.h) */
+                flatmpc_real lh[NX] = {FLATMPC_R(0.0)}, *dw = qp->dw;
+                for (int j = q; j < NZ; ++j)
+                    for (int k = 0; k < NX; ++k) lh[k] += qp->E[j * NX + k] * qp->d[j];
+                memcpy(dw, lh, sizeof(lh));
+                lowrank_solve(qp, dw);
+                for (int k = 0; k < NX; ++k) dw[k] = -dw[k];
+                tail += flatmpc_dot(lh, dw, NX);
+                for (int j = 0; j < q; ++j) qp->dt[j] = qp->d[j] + flatmpc_dot(qp->E + j * NX, dw, NX);
+                if (has_primal && !(tail > FLATMPC_R(0.0))) return FLATMPC_QP_LOWRANK_FAILED;
+                solve_r(qp, qp->dt);
+            } else
+#endif
+                solve_r(qp, qp->d);
             const flatmpc_real t_full = has_primal ? slack / tail : INFINITY;
             flatmpc_real t_part = INFINITY;
             int blocking = -1;
@@ -319,12 +462,22 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
                     blocking = k;
                 }
             }
-            if (!has_primal && blocking < 0) return FLATMPC_QP_INFEASIBLE;
+            if (!has_primal && blocking < 0) {
+#ifdef FLATMPC_LOWRANK
+                if (qp->mu > FLATMPC_R(0.0)) return FLATMPC_QP_LOWRANK_FAILED; /* found at mu = 0 first */
+#endif
+                return FLATMPC_QP_INFEASIBLE;
+            }
             const flatmpc_real t = t_full < t_part ? t_full : t_part;
             for (int k = 0; k < q; ++k) qp->u[k] -= t * qp->r[k];
             if (has_primal) { /* z += t dz with dz = -J2 d2 = -h */
                 primal_direction(qp);
-                for (int i = 0; i < NZ; ++i) qp->z[i] -= t * qp->h[i];
+#ifdef FLATMPC_LOWRANK
+                const flatmpc_real *dz = qp->mu > FLATMPC_R(0.0) ? qp->ht : qp->h;
+#else
+                const flatmpc_real *dz = qp->h;
+#endif
+                for (int i = 0; i < NZ; ++i) qp->z[i] -= t * dz[i];
                 slack -= t * tail;
                 qp->objective += t * tail * (up + FLATMPC_R(0.5) * t);
             }
@@ -383,3 +536,34 @@ flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const
     if (qp->q > 0) equality_point(qp, b, 1);
     return iterate(qp, A, b, max_iter, cutoff);
 }
+
+#ifdef FLATMPC_LOWRANK
+void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu) {
+    if (mu > FLATMPC_R(0.0)) lowrank_ensure_e(qp, L);
+    qp->mu = mu;
+    if (mu > FLATMPC_R(0.0)) lowrank_full(qp);
+}
+
+void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatmpc_real *b, flatmpc_real *S,
+                              flatmpc_real *c) {
+    lowrank_ensure_e(qp, L);
+    const int q = qp->q;
+    flatmpc_real wb[NZ];
+    for (int i = 0; i < q; ++i) {
+        const flatmpc_real *Ri = COL(qp->R, i);
+        wb[i] = (b[qp->active[i]] - flatmpc_dot(Ri, wb, i)) / Ri[i];
+    }
+    memset(S, 0, sizeof(flatmpc_real) * NX * NX);
+    for (int k = 0; k < NX; ++k) c[k] = FLATMPC_R(0.0);
+    for (int j = 0; j < NZ; ++j) {
+        const flatmpc_real *e = qp->E + j * NX;
+        if (j < q)
+            for (int k = 0; k < NX; ++k) c[k] += e[k] * wb[j];
+        else
+            for (int a = 0; a < NX; ++a)
+                for (int k = 0; k < NX; ++k) S[a * NX + k] += e[a] * e[k];
+    }
+}
+
+void flatmpc_qp_equality(flatmpc_qp *qp, const flatmpc_real *b) { equality_point(qp, b, 0); }
+#endif

@@ -25,8 +25,24 @@ typedef enum {
     FLATMPC_QP_OPTIMAL = 0,
     FLATMPC_QP_ITERATION_LIMIT = 1,
     FLATMPC_QP_INFEASIBLE = 2,   /* the polytope A z <= b is empty (dual unbounded) */
-    FLATMPC_QP_CUTOFF = 3        /* the dual objective passed the cutoff (a lower bound on the optimum) */
+    FLATMPC_QP_CUTOFF = 3,       /* the dual objective passed the cutoff (a lower bound on the optimum) */
+    FLATMPC_QP_LOWRANK_FAILED = 4 /* low-rank mode (mu > 0): a curvature or an empty polytope came out
+                                     of rounding; the caller solves this QP on a factor of Hmu */
 } flatmpc_qp_status;
+
+/* Low-rank mode (double builds; -DFLATMPC_NO_LOWRANK leaves it out): qp->J stays a factor of H
+ * (J' H J = I) with its active set, and the QP is solved for Hmu = H + mu L'L, L (6, n), through
+ * 6 x 6 systems: with E = J' L' (n, 6; E1 its first q rows, E2 the rest) and
+ * K = I / mu + E2' E2, a step of the dual method for a_p (d = J' a_p) is
+ *     dw = -K^{-1} E2' d2,  d~ = d + E dw,  dz = -J2 d~2,  r = R^{-1} d~1,  tail = ||d2||^2 + dw' E2' d2
+ * and the equality point on the active set (wb = R^{-T} b_W)
+ *     w = K^{-1} E1' wb,  z = J1 wb - J2 E2 w,  u = -R^{-1} (wb + E1 w),  L z = w / mu,
+ * so a change of mu keeps the active set and its factor (no refactorisation, no re-adds).
+ * S = E2' E2 and M = J2 E2 are computed at each change of mu and then follow each add or drop
+ * by a rank-1 term (the row of E and column of J that leave or join the null space). */
+#if !defined(FLATMPC_SINGLE) && !defined(FLATMPC_NO_LOWRANK)
+#define FLATMPC_LOWRANK
+#endif
 
 /* A (m, n) with unit-norm rows, in G = FLATMPC_ROW_GROUPS groups of consecutive rows that
  * share at most W columns (e.g. the V* rows of one stage): group g holds rows
@@ -58,6 +74,18 @@ typedef struct {
     flatmpc_real objective;             /* 0.5 z' Hmu z = 0.5 ||J1' Hmu z||^2 of the current point */
     int q;                              /* number of active constraints                     */
     int iterations;                     /* add/drop steps of the last solve                 */
+#ifdef FLATMPC_LOWRANK
+    flatmpc_real mu;                    /* low-rank mode when > 0 (see above)               */
+    int e_valid;                        /* E below belongs to the current J                 */
+    const flatmpc_real *L;              /* (6, n) row-major                                 */
+    flatmpc_real E[FLATMPC_NZ * FLATMPC_NX]; /* (n, 6) row-major: J' L'                      */
+    flatmpc_real S[FLATMPC_NX * FLATMPC_NX]; /* E2' E2 (6, 6)                                 */
+    flatmpc_real M[FLATMPC_NX * FLATMPC_NZ]; /* J2 E2 (n, 6) by columns (column k at k n)     */
+    flatmpc_real K[FLATMPC_NX * FLATMPC_NX]; /* Cholesky factor (lower, row-major) of I/mu + S */
+    flatmpc_real dw[FLATMPC_NX];        /* scratch: dw of the step                          */
+    flatmpc_real dt[FLATMPC_NZ];        /* scratch: d~1                                     */
+    flatmpc_real ht[FLATMPC_NZ];        /* scratch: h + M dw = J2 d~2 = -dz                 */
+#endif
 } flatmpc_qp;
 
 /* Per-block minima of b for the pruned scan of the most violated row: call once whenever b
@@ -100,6 +128,20 @@ flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const
  * Mu + r n: (k, n) row-major, contiguous for the updates) and S (k, k) row-major. */
 void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, flatmpc_real *M, flatmpc_real *Mu,
                             flatmpc_real *S);
+
+#ifdef FLATMPC_LOWRANK
+/* Switch to Hmu = H + mu L'L on the current active set (qp->J a factor of H; E computed
+ * on first use after flatmpc_qp_start) and leave z, u as they are; mu = 0 leaves low-rank mode. */
+void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu);
+
+/* The terms of the secular equation on the active set: S = E2' E2 (6, 6) row-major and
+ * c = E1' R^{-T} b_W = L z at mu = 0, so that L z(mu) = (I + mu S)^{-1} c (L set by set_mu). */
+void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatmpc_real *b, flatmpc_real *S,
+                              flatmpc_real *c);
+
+/* The equality-constrained point on the active set at the current mu (no drops). */
+void flatmpc_qp_equality(flatmpc_qp *qp, const flatmpc_real *b);
+#endif
 
 /* 1 if qp->z, qp->u solve the QP on their active set: no violation above the QP
  * tolerance outside it and all multipliers >= 0; else 0. */

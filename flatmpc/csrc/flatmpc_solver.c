@@ -219,7 +219,11 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
 #endif
     ws->spent += FLATMPC_QP_SOLVE_COST;
     if (resume) {
-        /* factor and active set left by predict() at mu = 0 */
+        /* the factor and active set left by predict() at mu = 0 or, in low-rank mode, by the
+         * last QP or move of the search: the factor of H, solved at mu through 6 x 6 systems */
+#ifdef FLATMPC_LOWRANK
+        flatmpc_qp_set_mu(qp, flatmpc_L, mu);
+#endif
     } else if (mu == FLATMPC_R(0.0)) {
         memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
     } else {
@@ -352,6 +356,29 @@ static int parametric_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_re
     return 0;
 }
 
+#ifdef FLATMPC_LOWRANK
+/* parametric_step in low-rank mode: on the active set in ws->qp (its factor one of H), the mu
+ * where ||L z(mu)||^2 = eps_f, L z(mu) = (I + mu S)^{-1} c (flatmpc_qp_secular_terms), or mu = 0
+ * if y(0) <= eps_f; moves z, u there (no drops). Returns -1 if no such mu exists. */
+static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real *mu_next) {
+    flatmpc_qp *qp = &ws->qp;
+    flatmpc_real S[NX][NX], V[NX][NX], lam[NX], c[NX], a[NX], mu;
+    flatmpc_qp_secular_terms(qp, flatmpc_L, ws->b, &S[0][0], c);
+    eig_sym(S, V, lam);
+    for (int i = 0; i < NX; ++i) {
+        a[i] = FLATMPC_R(0.0);
+        for (int k = 0; k < NX; ++k) a[i] += V[k][i] * c[k];
+        a[i] *= a[i];
+    }
+    if (secular_root(a, lam, eps_f, FLATMPC_R(0.0), &mu) != 0) return -1;
+    mu = flatmpc_max(mu, FLATMPC_R(0.0));
+    flatmpc_qp_set_mu(qp, flatmpc_L, mu);
+    flatmpc_qp_equality(qp, ws->b);
+    *mu_next = mu;
+    return 0;
+}
+#endif
+
 static int status_of_qp(flatmpc_qp_status st) {
     switch (st) {
         case FLATMPC_QP_OPTIMAL: return FLATMPC_OPTIMAL;
@@ -372,23 +399,41 @@ static int predict(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *
     if (ws->n_search_active > 0) memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
     flatmpc_qp_start(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active, 0);
     ellipsoid_terms(ws, qp->z);
+#ifdef FLATMPC_LOWRANK
+    if (flatmpc_dot(ws->Lz, ws->Lz, NX) > eps_f && lowrank_step(ws, eps_f, &mu) != 0) return 0;
+#else
     if (flatmpc_dot(ws->Lz, ws->Lz, NX) > eps_f && parametric_step(ws, eps_f, FLATMPC_R(0.0), &mu) != 0) return 0;
+#endif
     if (!flatmpc_qp_is_optimal(qp, &A_ROWS, ws->b)) return 0;
     sol->mu = mu;
     return 1;
 }
 
-/* The search on mu (see the file comment). Leaves the optimal point in ws->qp, mu in sol. */
-static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu, int resume,
+/* The search on mu (see the file comment). Leaves the optimal point in ws->qp, mu in sol.
+ * Low-rank mode (flatmpc_qp.h; not with legacy): after its first QP the search keeps one active
+ * set and its factor of H, each next QP resuming from the last at the new mu; a QP that fails
+ * there (FLATMPC_QP_LOWRANK_FAILED) is solved again on a factor of H + mu L'L, as is the rest of
+ * the search (legacy). */
+static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu, int resume, int legacy,
                      flatmpc_solution *sol) {
+#ifndef FLATMPC_LOWRANK
+    legacy = 1;
+#endif
     const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
     flatmpc_real lo = FLATMPC_R(0.0), hi = INFINITY; /* y(lo) > eps_f once lo_known; y(hi) < eps_f */
     int lo_known = 0;
     for (sol->qp_solves = 0; sol->qp_solves < FLATMPC_MU_MAX_EVALS;) {
         flatmpc_real y = FLATMPC_R(0.0);
-        const flatmpc_qp_status st = solve_at(ws, mu, eps_f, resume && sol->qp_solves == 0, &y);
+        const int first = sol->qp_solves == 0;
+        flatmpc_qp_status st = solve_at(ws, mu, eps_f, first ? resume : !legacy, &y);
         sol->qp_solves += 1;
         sol->iterations += ws->qp.iterations;
+        if (st == FLATMPC_QP_LOWRANK_FAILED) { /* again on a factor of H + mu L'L */
+            legacy = 1;
+            st = solve_at(ws, mu, eps_f, 0, &y);
+            sol->qp_solves += 1;
+            sol->iterations += ws->qp.iterations;
+        }
         if (st != FLATMPC_QP_OPTIMAL) return status_of_qp(st);
         sol->mu = mu;
         if (mu == FLATMPC_R(0.0) && y <= eps_f) return FLATMPC_OPTIMAL;
@@ -401,8 +446,12 @@ static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu,
             hi = mu;
         }
         flatmpc_real next = NAN;
-        if (parametric_step(ws, eps_f, mu, &next) == 0 &&
-            flatmpc_qp_is_optimal(&ws->qp, &A_ROWS, ws->b)) {
+#ifdef FLATMPC_LOWRANK
+        const int moved = legacy ? parametric_step(ws, eps_f, mu, &next) : lowrank_step(ws, eps_f, &next);
+#else
+        const int moved = parametric_step(ws, eps_f, mu, &next);
+#endif
+        if (moved == 0 && flatmpc_qp_is_optimal(&ws->qp, &A_ROWS, ws->b)) {
             sol->mu = next; /* KKT of the QP at next on the same active set: the optimum */
             return FLATMPC_OPTIMAL;
         }
@@ -630,7 +679,7 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
     /* warm: first the prediction on the warm active set; if it fails, the search resumes from
      * its state at mu = 0 */
     if (use_warm && predict(ws, eps_f, sol)) sol->status = FLATMPC_OPTIMAL;
-    else sol->status = search_mu(ws, eps_f, FLATMPC_R(0.0), use_warm, sol);
+    else sol->status = search_mu(ws, eps_f, FLATMPC_R(0.0), use_warm, 0, sol);
     if (sol->status == FLATMPC_OPTIMAL) sol->status = verify(ws, eps_f, sol);
     if (sol->status == FLATMPC_NUMERICAL_FAILURE && sol->mu > FLATMPC_R(0.0)) {
         /* refinement: a point moved far by the rank-6 update loses digits (near the feasibility
@@ -638,7 +687,7 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
         const int solves = sol->qp_solves; /* search_mu restarts this count */
         memcpy(ws->search_active, ws->qp.active, sizeof(int) * (size_t)ws->qp.q);
         ws->n_search_active = ws->qp.q;
-        sol->status = search_mu(ws, eps_f, sol->mu, 0, sol);
+        sol->status = search_mu(ws, eps_f, sol->mu, 0, 1, sol);
         sol->qp_solves += solves;
         if (sol->status == FLATMPC_OPTIMAL) sol->status = verify(ws, eps_f, sol);
     }
