@@ -169,7 +169,7 @@ def run_benchmark(
     hard_refs = [arbiter.solve(x, rhs, eps_f) for x in hard]
 
     def ours(out: Path) -> None:
-        codegen.generate(qp, out)
+        codegen.generate(qp, out, nominal=codegen.nominal_of(design, qp))
         codegen.build(out, native=True)
 
     def casadis(out: Path) -> None:

@@ -282,7 +282,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
         casadi_codegen.generate(design, qp, out)
         artifacts = casadi_codegen.build(out, native=args.native)
     else:
-        codegen.generate(qp, out)
+        codegen.generate(qp, out, nominal=codegen.nominal_of(design, qp))
         artifacts = codegen.build(out, native=args.native)
     synthesis.save(design, out / "design.json")
     print(

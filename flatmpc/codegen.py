@@ -34,8 +34,10 @@ import tempfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
+import clarabel
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy import linalg, optimize, sparse
@@ -311,6 +313,100 @@ def objective_bound_data(qp: CondensedQCQP) -> tuple[Array, Array, float, float,
     return C, c0, r_z, float(eig[0]) * (1.0 - 1e-9), float(eig[-1]) * (1.0 + 1e-9)
 
 
+CERTIFICATES = 64
+"""Infeasibility certificates stored in a double build (:func:`infeasibility_certificates`)."""
+
+
+def infeasibility_certificates(
+    qp: CondensedQCQP, parameter: ArrayLike, eps_f: float, count: int = CERTIFICATES, seed: int = 0
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """``(Cx, Cp, c0, cn, rn, ca)``: Farkas certificates of the QCQP's infeasibility, valid for
+    every runtime ``x~``, parameter ``p`` and ``eps_f`` (the pre-check of flatmpc_solver.c).
+
+    For ``lam >= 0`` and ``c`` with ``r = A' lam - L' c``, every feasible ``z`` has
+    ``lam' A z <= lam' b`` and ``lam' A z = c' L z + r' z >= -||c|| sqrt(eps_f) - ||r|| ||z||``,
+    so ``lam' b(x~, p) + ||c|| sqrt(eps_f) + ||r|| ||z||_max < 0`` proves that no ``z`` exists;
+    ``lam' b = c0 + Cx . x~ + Cp . p`` is affine. Each ``lam`` is the multiplier of the linear
+    rows in ``max t s.t. t u`` feasible (``u`` a random unit ray, seeded; ``parameter`` and
+    ``eps_f`` nominal values, which only choose the certificates), i.e. of a face of the
+    feasible set of ``x~`` that the ray meets; ``c`` is the least-squares fit. ``rn`` bounds
+    ``||r||`` including its rounding, ``ca`` the rounding of the stored sums (relative 1e-12 of
+    their absolute terms), both used as margins at run time."""
+    p_nom = np.asarray(parameter, dtype=float)
+    Bx, Bv = qp.Bp[:, :NX], qp.Bp[:, NX:]
+    b_nom = qp.b0 + Bv @ p_nom
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.presolve_enable = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
+    rng = np.random.default_rng(seed)
+    rays = rng.normal(size=(count, NX))
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    m, n = qp.m, qp.n
+    P = sparse.csc_matrix((n + 1, n + 1))
+    q = np.zeros(n + 1)
+    q[-1] = -1.0
+    b = np.concatenate([b_nom, [1e3, np.sqrt(eps_f)], np.zeros(NX)])
+    cones = [clarabel.NonnegativeConeT(m + 1), clarabel.SecondOrderConeT(NX + 1)]
+    out: list[tuple[Array, Array, float, float, float, float]] = []
+    for u in rays:
+        A = np.zeros((m + 2 + NX, n + 1))
+        A[:m, :n], A[:m, n] = qp.A, -Bx @ u
+        A[m, n] = 1.0
+        A[m + 2 :, :n] = -qp.L
+        sol = clarabel.DefaultSolver(P, q, sparse.csc_matrix(A), b, cones, settings).solve()
+        if str(sol.status) != "Solved":
+            continue
+        lam = np.maximum(np.asarray(sol.z)[:m], 0.0)
+        scale = np.linalg.norm(Bx.T @ lam)
+        if not scale > 0.0:
+            continue
+        lam = lam / scale
+        c = np.linalg.lstsq(qp.L.T, qp.A.T @ lam, rcond=None)[0]
+        r = qp.A.T @ lam - qp.L.T @ c
+        rn = np.linalg.norm(r) + 1e-12 * np.linalg.norm(np.abs(qp.A.T) @ lam + np.abs(qp.L.T) @ np.abs(c))
+        ca = 1e-12 * (
+            np.abs(qp.b0) @ lam + np.sum(np.abs(Bx.T) @ lam) + np.sum(np.abs(Bv.T) @ lam) + np.linalg.norm(c)
+        )
+        out.append((Bx.T @ lam, Bv.T @ lam, float(lam @ qp.b0), float(np.linalg.norm(c)), float(rn), float(ca)))
+    if not out:
+        z = np.zeros((0, NX))
+        return z, np.zeros((0, qp.m_p)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0)
+    cols = list(zip(*out, strict=True))
+    return (np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]), np.array(cols[4]),
+            np.array(cols[5]))
+
+
+def nominal_of(design: Any, qp: CondensedQCQP) -> tuple[Array, float] | None:
+    """``(parameter, eps_f)`` of ``design`` for :func:`generate` (its ``V*`` right-hand side), or None
+    for a design with a state box (its parameter follows the reference: no certificates)."""
+    if qp.m_s > 0:
+        return None
+    return qp.parameter(design.V_star.b), float(design.eps_f)
+
+
+def _certificate_lines(qp: CondensedQCQP, nominal: tuple[ArrayLike, float] | None) -> list[str]:
+    """The certificates of the pre-check (inside the FLATMPC_CERTIFICATE block), none without
+    ``nominal``."""
+    if nominal is None:
+        return ["#define FLATMPC_N_CERTS 0\n"]
+    Cx, Cp, c0, cn, rn, ca = infeasibility_certificates(qp, nominal[0], float(nominal[1]))
+    if len(c0) == 0:
+        return ["#define FLATMPC_N_CERTS 0\n"]
+    return [
+        "/* the pre-check (codegen.infeasibility_certificates): certificate i proves infeasibility when\n"
+        " * cert_0 + cert_x . x~ + cert_p . vstar_rhs + cert_c sqrt(eps_f) + margin < 0, margin =\n"
+        " * cert_r ||z||_max + cert_a (1 + |x~|_inf + |vstar_rhs|_inf + sqrt(eps_f)) + rounding */\n",
+        f"#define FLATMPC_N_CERTS {len(c0)}\n",
+        _c_array("flatmpc_real", "flatmpc_cert_x", Cx),
+        _c_array("flatmpc_real", "flatmpc_cert_p", Cp),
+        _c_array("flatmpc_real", "flatmpc_cert_0", c0),
+        _c_array("flatmpc_real", "flatmpc_cert_c", cn),
+        _c_array("flatmpc_real", "flatmpc_cert_r", rn),
+        _c_array("flatmpc_real", "flatmpc_cert_a", ca),
+    ]
+
+
 def _shifted_rows(qp: CondensedQCQP) -> Array:
     """Row index of each constraint one stage earlier: Z rows stay, V* (and state-box) rows of
     stage i move to stage i - 1, those of stage 0 leave (-1). Rows: m_z of Z, then m_v per stage
@@ -324,7 +420,7 @@ def _shifted_rows(qp: CondensedQCQP) -> Array:
     return shifted
 
 
-def _data_header(qp: CondensedQCQP, rows: RowGroups) -> str:
+def _data_header(qp: CondensedQCQP, rows: RowGroups, nominal: tuple[ArrayLike, float] | None = None) -> str:
     mu_scale = float(np.trace(qp.H) / np.sum(qp.L**2))
     F, G, s = mu_factor(qp)
     Zg, CinvT = z_rows_reduced(qp)
@@ -356,6 +452,7 @@ def _data_header(qp: CondensedQCQP, rows: RowGroups) -> str:
         f"#define FLATMPC_H_EIG_MIN {eig_min!r}\n#define FLATMPC_H_EIG_MAX {eig_max!r}\n",
         _c_array("flatmpc_real", "flatmpc_bound_C", bound_C),
         _c_array("flatmpc_real", "flatmpc_bound_c0", bound_c0),
+        *_certificate_lines(qp, nominal),
         "#endif\n",
         "/* L (6, n) row-major: x*_N' P x*_N = ||L z||^2 */\n",
         _c_array("flatmpc_real", "flatmpc_L", qp.L),
@@ -383,10 +480,14 @@ def _data_header(qp: CondensedQCQP, rows: RowGroups) -> str:
     return "".join(parts)
 
 
-def generate(qp: CondensedQCQP, out_dir: str | Path) -> Path:
+def generate(qp: CondensedQCQP, out_dir: str | Path, nominal: tuple[ArrayLike, float] | None = None) -> Path:
     """Write the complete C sources of the solver for ``qp`` into ``out_dir`` (created if needed).
 
-    Returns ``out_dir``. Running it twice on the same problem produces identical files.
+    ``nominal``: ``(parameter, eps_f)``, the runtime right-hand side (:meth:`CondensedQCQP.parameter`)
+    and terminal level the design is flown with; with it the double build stores
+    :data:`CERTIFICATES` infeasibility certificates (:func:`infeasibility_certificates`), valid for
+    every runtime value, that refuse most infeasible states before any QP. Returns ``out_dir``.
+    Running it twice on the same problem produces identical files.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -394,7 +495,7 @@ def generate(qp: CondensedQCQP, out_dir: str | Path) -> Path:
     rows = RowGroups.of(qp)
     write_atomic(out / DIMS_HEADER, _dims_header(qp, rows, functions))
     write_atomic(out / STATUS_HEADER, status_header(qp.n, NX * (qp.N + 1)))
-    write_atomic(out / "flatmpc_data.h", _data_header(qp, rows))
+    write_atomic(out / "flatmpc_data.h", _data_header(qp, rows, nominal))
     # casadi_real is flatmpc_real: the evaluations follow the precision of the build
     cg = ca.CodeGenerator(
         CASADI_FILE, {"with_header": True, "casadi_int": "int", "casadi_real": "flatmpc_real"}

@@ -163,10 +163,10 @@ static void add_active_normals(const flatmpc_qp *qp, flatmpc_real *grad) {
 }
 
 #ifdef FLATMPC_CERTIFICATE
-/* U >= 0.5 z'Hz for every z of the polytope (eq. 23): 0.5 eig_max(H) ||z||^2 with
- * ||x*_0|| <= ||x~|| + r_Z and |v_k| bounded by LP duality from vstar_rhs, for each of the N
- * inputs (codegen.objective_bound_data; the state box only shrinks the polytope). */
-static flatmpc_real objective_bound(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs) {
+/* A bound on ||z||^2 for every z of the polytope (eq. 23): ||x*_0|| <= ||x~|| + r_Z and |v_k|
+ * bounded by LP duality from vstar_rhs, for each of the N inputs (codegen.objective_bound_data;
+ * the state box only shrinks the polytope). U = 0.5 eig_max(H) times it bounds 0.5 z'Hz. */
+static flatmpc_real z_norm2_bound(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs) {
     const flatmpc_real x0 = flatmpc_sqrt(flatmpc_dot(x_tilde, x_tilde, NX)) + FLATMPC_Z_RADIUS;
     flatmpc_real v2 = FLATMPC_R(0.0);
     for (int k = 0; k < FLATMPC_NU; ++k) {
@@ -176,8 +176,40 @@ static flatmpc_real objective_bound(const flatmpc_real *x_tilde, const flatmpc_r
                                      flatmpc_bound_c0[s]);
         v2 += vk * vk;
     }
-    return FLATMPC_R(0.5) * FLATMPC_H_EIG_MAX * (x0 * x0 + FLATMPC_HORIZON * v2);
+    return x0 * x0 + FLATMPC_HORIZON * v2; /* >= ||z||^2 */
 }
+
+#if FLATMPC_N_CERTS > 0 && !defined(FLATMPC_NO_PRECHECK)
+/* The pre-check: 1 if a stored Farkas certificate (codegen.infeasibility_certificates) proves
+ * the QCQP infeasible: lam >= 0 and c with ||A' lam - L' c|| <= cert_r give, for every feasible
+ * z, lam' b + ||c|| sqrt(eps_f) + cert_r ||z|| >= 0, with lam' b = cert_0 + cert_x . x~ +
+ * cert_p . vstar_rhs. A certificate counts only below minus its margin: cert_r times the bound
+ * on ||z|| over the polytope, the rounding of the stored sums (cert_a) and of this sum. */
+static int precheck_infeasible(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs, flatmpc_real eps_f,
+                               flatmpc_real z_norm2) {
+    const flatmpc_real se = flatmpc_sqrt(eps_f);
+    for (int i = 0; i < FLATMPC_N_CERTS; ++i) {
+        const flatmpc_real *cx = flatmpc_cert_x + i * NX, *cp = flatmpc_cert_p + i * FLATMPC_NV_ROWS;
+        const flatmpc_real v = flatmpc_cert_0[i] + flatmpc_dot(cx, x_tilde, NX) +
+                               flatmpc_dot(cp, vstar_rhs, FLATMPC_NV_ROWS) + flatmpc_cert_c[i] * se;
+        if (!(v < FLATMPC_R(0.0))) continue;
+        flatmpc_real abs_sum = flatmpc_fabs(flatmpc_cert_0[i]) + flatmpc_cert_c[i] * se, xn = FLATMPC_R(0.0),
+                     pn = FLATMPC_R(0.0);
+        for (int k = 0; k < NX; ++k) {
+            abs_sum += flatmpc_fabs(cx[k] * x_tilde[k]);
+            xn = flatmpc_max(xn, flatmpc_fabs(x_tilde[k]));
+        }
+        for (int k = 0; k < FLATMPC_NV_ROWS; ++k) {
+            abs_sum += flatmpc_fabs(cp[k] * vstar_rhs[k]);
+            pn = flatmpc_max(pn, flatmpc_fabs(vstar_rhs[k]));
+        }
+        const flatmpc_real margin = flatmpc_cert_r[i] * flatmpc_sqrt(z_norm2) +
+                                    flatmpc_cert_a[i] * (FLATMPC_R(1.0) + xn + pn + se) + CERTIFICATE_TOL * abs_sum;
+        if (v + margin < FLATMPC_R(0.0)) return 1;
+    }
+    return 0;
+}
+#endif
 
 /* A lower bound on the QP optimum at mu from the point and multipliers in ws->qp, from the data:
  * the Lagrangian l(z) = 0.5 z'(H + mu L'L) z + u'(A_W z - b_W) with u >= 0 has its minimum above
@@ -652,13 +684,23 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
         return;
     }
 
+#ifdef FLATMPC_CERTIFICATE
+    const flatmpc_real z_norm2 = z_norm2_bound(x_tilde, vstar_rhs);
+#if FLATMPC_N_CERTS > 0 && !defined(FLATMPC_NO_PRECHECK)
+    if (!(warm && ws->has_warm) && precheck_infeasible(x_tilde, vstar_rhs, eps_f, z_norm2)) {
+        ws->has_warm = 0;
+        sol->status = FLATMPC_INFEASIBLE;
+        return;
+    }
+#endif
+#endif
     /* b = b0 + Bp [x_tilde; vstar_rhs], exported by CasADi */
     const flatmpc_real *arg[2] = {x_tilde, vstar_rhs};
     flatmpc_real *res[1] = {ws->b};
     if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return;
     flatmpc_qp_prepare(&ws->qp, &A_ROWS, ws->b);
 #ifdef FLATMPC_CERTIFICATE
-    ws->objective_bound = objective_bound(x_tilde, vstar_rhs);
+    ws->objective_bound = FLATMPC_R(0.5) * FLATMPC_H_EIG_MAX * z_norm2;
 #endif
 
     /* Warm only after a solve with the ellipsoid inactive: when it was active, mu and the active
