@@ -173,7 +173,7 @@ def status_header(nz: int, plan_len: int, solver: str = "flatmpc") -> str:
     )
 
 
-def _dims_header(qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Function, ...]) -> str:
+def _dims_header(qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Function, ...], n_certs: int = 0) -> str:
     sz_w = max(1, *(int(f.sz_w()) for f in functions))
     sz_iw = max(1, *(int(f.sz_iw()) for f in functions))
     defines = {
@@ -186,6 +186,7 @@ def _dims_header(qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Functio
         "FLATMPC_HORIZON": qp.N,
         "FLATMPC_NV_ROWS": qp.m_p,  # the runtime right-hand side: V*'s, then the state box's
         "FLATMPC_PLAN_LEN": NX * (qp.N + 1),
+        "FLATMPC_N_CERTS": n_certs,  # infeasibility certificates of the pre-check (0: none)
         "FLATMPC_CASADI_SZ_W": sz_w,
         "FLATMPC_CASADI_SZ_IW": sz_iw,
     }
@@ -313,7 +314,7 @@ def objective_bound_data(qp: CondensedQCQP) -> tuple[Array, Array, float, float,
     return C, c0, r_z, float(eig[0]) * (1.0 - 1e-9), float(eig[-1]) * (1.0 + 1e-9)
 
 
-CERTIFICATES = 64
+CERTIFICATES = 128
 """Infeasibility certificates stored in a double build (:func:`infeasibility_certificates`)."""
 
 
@@ -385,26 +386,25 @@ def nominal_of(design: Any, qp: CondensedQCQP) -> tuple[Array, float] | None:
     return qp.parameter(design.V_star.b), float(design.eps_f)
 
 
-def _certificate_lines(qp: CondensedQCQP, nominal: tuple[ArrayLike, float] | None) -> list[str]:
-    """The certificates of the pre-check (inside the FLATMPC_CERTIFICATE block), none without
-    ``nominal``."""
+def _certificate_lines(qp: CondensedQCQP, nominal: tuple[ArrayLike, float] | None) -> tuple[list[str], int]:
+    """The certificates of the pre-check (inside the FLATMPC_CERTIFICATE block of flatmpc_data.h)
+    and their number, none without ``nominal``."""
     if nominal is None:
-        return ["#define FLATMPC_N_CERTS 0\n"]
+        return [], 0
     Cx, Cp, c0, cn, rn, ca = infeasibility_certificates(qp, nominal[0], float(nominal[1]))
     if len(c0) == 0:
-        return ["#define FLATMPC_N_CERTS 0\n"]
+        return [], 0
     return [
         "/* the pre-check (codegen.infeasibility_certificates): certificate i proves infeasibility when\n"
         " * cert_0 + cert_x . x~ + cert_p . vstar_rhs + cert_c sqrt(eps_f) + margin < 0, margin =\n"
         " * cert_r ||z||_max + cert_a (1 + |x~|_inf + |vstar_rhs|_inf + sqrt(eps_f)) + rounding */\n",
-        f"#define FLATMPC_N_CERTS {len(c0)}\n",
         _c_array("flatmpc_real", "flatmpc_cert_x", Cx),
         _c_array("flatmpc_real", "flatmpc_cert_p", Cp),
         _c_array("flatmpc_real", "flatmpc_cert_0", c0),
         _c_array("flatmpc_real", "flatmpc_cert_c", cn),
         _c_array("flatmpc_real", "flatmpc_cert_r", rn),
         _c_array("flatmpc_real", "flatmpc_cert_a", ca),
-    ]
+    ], len(c0)
 
 
 def _shifted_rows(qp: CondensedQCQP) -> Array:
@@ -420,7 +420,7 @@ def _shifted_rows(qp: CondensedQCQP) -> Array:
     return shifted
 
 
-def _data_header(qp: CondensedQCQP, rows: RowGroups, nominal: tuple[ArrayLike, float] | None = None) -> str:
+def _data_header(qp: CondensedQCQP, rows: RowGroups, cert_lines: list[str]) -> str:
     mu_scale = float(np.trace(qp.H) / np.sum(qp.L**2))
     F, G, s = mu_factor(qp)
     Zg, CinvT = z_rows_reduced(qp)
@@ -452,7 +452,7 @@ def _data_header(qp: CondensedQCQP, rows: RowGroups, nominal: tuple[ArrayLike, f
         f"#define FLATMPC_H_EIG_MIN {eig_min!r}\n#define FLATMPC_H_EIG_MAX {eig_max!r}\n",
         _c_array("flatmpc_real", "flatmpc_bound_C", bound_C),
         _c_array("flatmpc_real", "flatmpc_bound_c0", bound_c0),
-        *_certificate_lines(qp, nominal),
+        *cert_lines,
         "#endif\n",
         "/* L (6, n) row-major: x*_N' P x*_N = ||L z||^2 */\n",
         _c_array("flatmpc_real", "flatmpc_L", qp.L),
@@ -493,9 +493,10 @@ def generate(qp: CondensedQCQP, out_dir: str | Path, nominal: tuple[ArrayLike, f
     out.mkdir(parents=True, exist_ok=True)
     functions = _casadi_functions(qp)
     rows = RowGroups.of(qp)
-    write_atomic(out / DIMS_HEADER, _dims_header(qp, rows, functions))
+    cert_lines, n_certs = _certificate_lines(qp, nominal)
+    write_atomic(out / DIMS_HEADER, _dims_header(qp, rows, functions, n_certs))
     write_atomic(out / STATUS_HEADER, status_header(qp.n, NX * (qp.N + 1)))
-    write_atomic(out / "flatmpc_data.h", _data_header(qp, rows, nominal))
+    write_atomic(out / "flatmpc_data.h", _data_header(qp, rows, cert_lines))
     # casadi_real is flatmpc_real: the evaluations follow the precision of the build
     cg = ca.CodeGenerator(
         CASADI_FILE, {"with_header": True, "casadi_int": "int", "casadi_real": "flatmpc_real"}

@@ -42,6 +42,7 @@ static void lowrank_refresh(flatmpc_qp *qp) {
     flatmpc_real *K = qp->K;
     memcpy(K, qp->S, sizeof(qp->K));
     for (int a = 0; a < NX; ++a) K[a * NX + a] += FLATMPC_R(1.0) / qp->mu;
+    qp->k_stale = 0;
     for (int i = 0; i < NX; ++i)
         for (int j = 0; j <= i; ++j) {
             flatmpc_real v = K[i * NX + j];
@@ -50,8 +51,9 @@ static void lowrank_refresh(flatmpc_qp *qp) {
         }
 }
 
-/* x <- K^{-1} x (6,) */
-static void lowrank_solve(const flatmpc_qp *qp, flatmpc_real *x) {
+/* x <- K^{-1} x (6,), K refreshed first if an add or drop changed S */
+static void lowrank_solve(flatmpc_qp *qp, flatmpc_real *x) {
+    if (qp->k_stale) lowrank_refresh(qp);
     const flatmpc_real *K = qp->K;
     for (int i = 0; i < NX; ++i) {
         for (int k = 0; k < i; ++k) x[i] -= K[i * NX + k] * x[k];
@@ -72,7 +74,7 @@ static void lowrank_rank1(flatmpc_qp *qp, int j, flatmpc_real sign) {
         flatmpc_real *Ma = qp->M + a * NZ;
         for (int i = 0; i < NZ; ++i) Ma[i] += se * Jj[i];
     }
-    lowrank_refresh(qp);
+    qp->k_stale = 1; /* K at its next use: drops often come in a row */
 }
 
 /* S, M from scratch on the current active set */
@@ -360,7 +362,12 @@ static void equality_point(flatmpc_qp *qp, const flatmpc_real *b, int drop_negat
             for (int j = 0; j < q; ++j)
                 for (int k = 0; k < NX; ++k) w6[k] += qp->E[j * NX + k] * w[j];
             lowrank_solve(qp, w6);
-            for (int j = 0; j < q; ++j) coef[j] = w[j] + flatmpc_dot(qp->E + j * NX, w6, NX);
+            for (int j = 0; j < q; ++j) {
+                const flatmpc_real *e = qp->E + j * NX;
+                flatmpc_real v = w[j];
+                for (int k = 0; k < NX; ++k) v += e[k] * w6[k];
+                coef[j] = v;
+            }
             memset(qp->z, 0, sizeof(qp->z));
             for (int j = 0; j < q; ++j) {
                 const flatmpc_real *Jj = COL(qp->J, j);
@@ -446,8 +453,13 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
                 memcpy(dw, lh, sizeof(lh));
                 lowrank_solve(qp, dw);
                 for (int k = 0; k < NX; ++k) dw[k] = -dw[k];
-                tail += flatmpc_dot(lh, dw, NX);
-                for (int j = 0; j < q; ++j) qp->dt[j] = qp->d[j] + flatmpc_dot(qp->E + j * NX, dw, NX);
+                for (int k = 0; k < NX; ++k) tail += lh[k] * dw[k];
+                for (int j = 0; j < q; ++j) {
+                    const flatmpc_real *e = qp->E + j * NX;
+                    flatmpc_real v = qp->d[j];
+                    for (int k = 0; k < NX; ++k) v += e[k] * dw[k];
+                    qp->dt[j] = v;
+                }
                 if (has_primal && !(tail > FLATMPC_R(0.0))) return FLATMPC_QP_LOWRANK_FAILED;
                 solve_r(qp, qp->dt);
             } else

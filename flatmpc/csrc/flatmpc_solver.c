@@ -179,20 +179,33 @@ static flatmpc_real z_norm2_bound(const flatmpc_real *x_tilde, const flatmpc_rea
     return x0 * x0 + FLATMPC_HORIZON * v2; /* >= ||z||^2 */
 }
 
-#if FLATMPC_N_CERTS > 0 && !defined(FLATMPC_NO_PRECHECK)
+#ifdef FLATMPC_PRECHECK
 /* The pre-check: 1 if a stored Farkas certificate (codegen.infeasibility_certificates) proves
  * the QCQP infeasible: lam >= 0 and c with ||A' lam - L' c|| <= cert_r give, for every feasible
  * z, lam' b + ||c|| sqrt(eps_f) + cert_r ||z|| >= 0, with lam' b = cert_0 + cert_x . x~ +
  * cert_p . vstar_rhs. A certificate counts only below minus its margin: cert_r times the bound
  * on ||z|| over the polytope, the rounding of the stored sums (cert_a) and of this sum. */
-static int precheck_infeasible(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs, flatmpc_real eps_f,
-                               flatmpc_real z_norm2) {
+static int precheck_infeasible(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
+                               flatmpc_real eps_f, flatmpc_real z_norm2) {
     const flatmpc_real se = flatmpc_sqrt(eps_f);
+    /* the terms without x~, kept in the workspace while vstar_rhs and eps_f stay the same */
+    int same = ws->cert_valid && ws->cert_eps == eps_f;
+    for (int k = 0; same && k < FLATMPC_NV_ROWS; ++k) same = ws->cert_rhs[k] == vstar_rhs[k];
+    if (!same) {
+        for (int i = 0; i < FLATMPC_N_CERTS; ++i)
+            ws->cert_h[i] = flatmpc_cert_0[i] + flatmpc_dot(flatmpc_cert_p + i * FLATMPC_NV_ROWS, vstar_rhs, FLATMPC_NV_ROWS) +
+                            flatmpc_cert_c[i] * se;
+        memcpy(ws->cert_rhs, vstar_rhs, sizeof(ws->cert_rhs));
+        ws->cert_eps = eps_f;
+        ws->cert_valid = 1;
+    }
     for (int i = 0; i < FLATMPC_N_CERTS; ++i) {
         const flatmpc_real *cx = flatmpc_cert_x + i * NX, *cp = flatmpc_cert_p + i * FLATMPC_NV_ROWS;
-        const flatmpc_real v = flatmpc_cert_0[i] + flatmpc_dot(cx, x_tilde, NX) +
-                               flatmpc_dot(cp, vstar_rhs, FLATMPC_NV_ROWS) + flatmpc_cert_c[i] * se;
+        flatmpc_real v = ws->cert_h[i];
+        for (int k = 0; k < NX; ++k) v += cx[k] * x_tilde[k];
         if (!(v < FLATMPC_R(0.0))) continue;
+        v = flatmpc_cert_0[i] + flatmpc_dot(cx, x_tilde, NX) + flatmpc_dot(cp, vstar_rhs, FLATMPC_NV_ROWS) +
+            flatmpc_cert_c[i] * se; /* from the data again, as the margin below */
         flatmpc_real abs_sum = flatmpc_fabs(flatmpc_cert_0[i]) + flatmpc_cert_c[i] * se, xn = FLATMPC_R(0.0),
                      pn = FLATMPC_R(0.0);
         for (int k = 0; k < NX; ++k) {
@@ -389,21 +402,57 @@ static int parametric_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_re
 }
 
 #ifdef FLATMPC_LOWRANK
+/* y(mu) = ||w||^2, w = (I + mu S)^{-1} c, and dy/dmu = -2 w' (I + mu S)^{-1} S w, by a Cholesky
+ * factor of I + mu S (6 x 6, symmetric positive definite for mu >= 0) */
+static flatmpc_real secular_chol(const flatmpc_real S[NX][NX], const flatmpc_real c[NX], flatmpc_real mu,
+                                 flatmpc_real *dy) {
+    flatmpc_real K[NX][NX], w[NX], t[NX];
+    for (int i = 0; i < NX; ++i)
+        for (int j = 0; j <= i; ++j) {
+            flatmpc_real v = (i == j ? FLATMPC_R(1.0) : FLATMPC_R(0.0)) + mu * S[i][j];
+            for (int k = 0; k < j; ++k) v -= K[i][k] * K[j][k];
+            K[i][j] = i == j ? flatmpc_sqrt(flatmpc_max(v, FLATMPC_R(0.0))) : v / K[j][j];
+        }
+    for (int pass = 0; pass < 2; ++pass) { /* w = K^{-1} c, then t = K^{-1} S w */
+        flatmpc_real *x = pass == 0 ? w : t;
+        for (int i = 0; i < NX; ++i) {
+            x[i] = pass == 0 ? c[i] : flatmpc_dot(S[i], w, NX);
+            for (int k = 0; k < i; ++k) x[i] -= K[i][k] * x[k];
+            x[i] /= K[i][i];
+        }
+        for (int i = NX - 1; i >= 0; --i) {
+            for (int k = i + 1; k < NX; ++k) x[i] -= K[k][i] * x[k];
+            x[i] /= K[i][i];
+        }
+    }
+    *dy = -FLATMPC_R(2.0) * flatmpc_dot(w, t, NX);
+    return flatmpc_dot(w, w, NX);
+}
+
 /* parametric_step in low-rank mode: on the active set in ws->qp (its factor one of H), the mu
  * where ||L z(mu)||^2 = eps_f, L z(mu) = (I + mu S)^{-1} c (flatmpc_qp_secular_terms), or mu = 0
- * if y(0) <= eps_f; moves z, u there (no drops). Returns -1 if no such mu exists. */
+ * if y(0) <= eps_f; moves z, u there (no drops). y is non-increasing in mu: the root is
+ * bracketed in [0, mu_max] (Newton on y^{-1/2}, bisection as the safeguard, as secular_root),
+ * and -1 is returned if y(mu_max) > eps_f (the search then goes to mu_max). */
 static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real *mu_next) {
     flatmpc_qp *qp = &ws->qp;
-    flatmpc_real S[NX][NX], V[NX][NX], lam[NX], c[NX], a[NX], mu;
+    flatmpc_real S[NX][NX], c[NX], dy, mu = FLATMPC_R(0.0);
     flatmpc_qp_secular_terms(qp, flatmpc_L, ws->b, &S[0][0], c);
-    eig_sym(S, V, lam);
-    for (int i = 0; i < NX; ++i) {
-        a[i] = FLATMPC_R(0.0);
-        for (int k = 0; k < NX; ++k) a[i] += V[k][i] * c[k];
-        a[i] *= a[i];
+    flatmpc_real lo = FLATMPC_R(0.0), hi = MU_MAX_FACTOR * FLATMPC_MU_SCALE; /* y(lo) > eps_f >= y(hi) */
+    if (secular_chol(S, c, FLATMPC_R(0.0), &dy) > eps_f) {
+        if (secular_chol(S, c, hi, &dy) > eps_f) return -1;
+        for (int it = 0; it < SECULAR_MAX_ITER; ++it) {
+            const flatmpc_real y = secular_chol(S, c, mu, &dy);
+            if (flatmpc_fabs(y - eps_f) <= SECULAR_TOL * eps_f) break;
+            if (y > eps_f) lo = mu;
+            else hi = mu;
+            flatmpc_real next = mu - (FLATMPC_R(1.0) / flatmpc_sqrt(y) - FLATMPC_R(1.0) / flatmpc_sqrt(eps_f)) /
+                                         (-FLATMPC_R(0.5) * dy / (y * flatmpc_sqrt(y)));
+            if (!(next > lo && next < hi)) next = FLATMPC_R(0.5) * (lo + hi);
+            if (flatmpc_fabs(next - mu) <= SECULAR_STEP_TOL * flatmpc_fabs(mu)) break;
+            mu = next;
+        }
     }
-    if (secular_root(a, lam, eps_f, FLATMPC_R(0.0), &mu) != 0) return -1;
-    mu = flatmpc_max(mu, FLATMPC_R(0.0));
     flatmpc_qp_set_mu(qp, flatmpc_L, mu);
     flatmpc_qp_equality(qp, ws->b);
     *mu_next = mu;
@@ -686,8 +735,8 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
 
 #ifdef FLATMPC_CERTIFICATE
     const flatmpc_real z_norm2 = z_norm2_bound(x_tilde, vstar_rhs);
-#if FLATMPC_N_CERTS > 0 && !defined(FLATMPC_NO_PRECHECK)
-    if (!(warm && ws->has_warm) && precheck_infeasible(x_tilde, vstar_rhs, eps_f, z_norm2)) {
+#ifdef FLATMPC_PRECHECK
+    if (!(warm && ws->has_warm) && precheck_infeasible(ws, x_tilde, vstar_rhs, eps_f, z_norm2)) {
         ws->has_warm = 0;
         sol->status = FLATMPC_INFEASIBLE;
         return;

@@ -73,6 +73,13 @@ typedef struct {
 /* the layout the Python binding (flatmpc.codegen.solution_struct) was generated with */
 typedef char flatmpc_solution_size_check[sizeof(flatmpc_solution) == FLATMPC_SOLUTION_BYTES ? 1 : -1];
 
+/* the pre-check of infeasibility (flatmpc_solver.c): double builds with certificates, unless
+ * -DFLATMPC_NO_CERTIFICATE or -DFLATMPC_NO_PRECHECK */
+#if !defined(FLATMPC_SOLVER_CASADI) && !defined(FLATMPC_SINGLE) && !defined(FLATMPC_NO_CERTIFICATE) && \
+    !defined(FLATMPC_NO_PRECHECK) && defined(FLATMPC_N_CERTS) && FLATMPC_N_CERTS > 0
+#define FLATMPC_PRECHECK
+#endif
+
 #ifdef FLATMPC_SOLVER_CASADI
 /* the workspace of `flatmpc codegen --solver casadi` (flatmpc_casadi_solver.c): the arguments and
  * results of the CasADi-generated functions; their own memory is static inside the generated code */
@@ -117,6 +124,12 @@ typedef struct {
     int spent;                              /* steps charged so far in this solve          */
     flatmpc_real casadi_w[FLATMPC_CASADI_SZ_W];   /* work of the CasADi-generated evaluations    */
     FLATMPC_CASADI_INT casadi_iw[FLATMPC_CASADI_SZ_IW];
+#ifdef FLATMPC_PRECHECK
+    flatmpc_real cert_h[FLATMPC_N_CERTS];         /* pre-check: the certificates' terms without x~ */
+    flatmpc_real cert_rhs[FLATMPC_NV_ROWS];       /*   for this vstar_rhs and eps_f (cert_valid)  */
+    flatmpc_real cert_eps;
+    int cert_valid;
+#endif
 } flatmpc_workspace;
 #endif
 
