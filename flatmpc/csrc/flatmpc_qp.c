@@ -207,11 +207,19 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
         for (int c0 = 0; c0 < rows; c0 += SCAN_BLOCK, ++blk) {
             if (norm - qp->block_min_b[blk] < worst - QP_VIOLATION_TOL) continue;
             const int c1 = c0 + SCAN_BLOCK < rows ? c0 + SCAN_BLOCK : rows;
+            /* the block's violations first (a branch-free loop that vectorises), then, only if
+             * one beats the current worst, the search for it among the inactive rows */
+            flatmpc_real sv[SCAN_BLOCK], top = -INFINITY;
             for (int r = c0; r < c1; ++r) {
                 flatmpc_real s = -b[r0 + r];
                 for (int k = 0; k < W; ++k) s += val[k * rows + r] * zg[k];
-                if (s > worst && !qp->is_active[r0 + r]) {
-                    worst = s;
+                sv[r - c0] = s;
+            }
+            for (int r = 0; r < c1 - c0; ++r) top = sv[r] > top ? sv[r] : top;
+            if (!(top > worst)) continue;
+            for (int r = c0; r < c1; ++r) {
+                if (sv[r - c0] > worst && !qp->is_active[r0 + r]) {
+                    worst = sv[r - c0];
                     p = r0 + r;
                 }
             }
@@ -412,7 +420,7 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
     qp->objective = FLATMPC_R(0.0);
 #ifdef FLATMPC_LOWRANK
     qp->mu = FLATMPC_R(0.0);
-    qp->e_valid = 0;
+    qp->e_valid = 0; /* E = J' L' when first needed (set_mu, secular_terms), then kept */
 #endif
     memset(qp->z, 0, sizeof(qp->z));
     memset(qp->is_active, 0, sizeof(qp->is_active));

@@ -104,7 +104,7 @@ flatmpc_real flatmpc_max_violation(const flatmpc_rows *A, const flatmpc_real *b,
 
 /* Make the constraints warm (n_warm,) active (skipping linearly dependent ones) on the factor
  * in qp->J and set z, u to the equality-constrained solution on them; with drop_negative,
- * drop constraints until every multiplier is >= 0. */
+ * drop constraints until every multiplier is >= 0. Low-rank mode: mu starts at 0. */
 void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b, const int *warm,
                       int n_warm, int drop_negative);
 

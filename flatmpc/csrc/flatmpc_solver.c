@@ -246,6 +246,9 @@ static flatmpc_real dual_bound(flatmpc_workspace *ws, flatmpc_real mu) {
 }
 #endif
 
+/* qp->J <- J0, the offline factor of H */
+static void use_offline_factor(flatmpc_qp *qp) { memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0)); }
+
 /* Solve the QP at mu, warm-started from ws->search_active (or, with resume, from the active
  * set and factor already in ws->qp); on success store the new active set in
  * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. FLATMPC_QP_CUTOFF: the QP's dual
@@ -270,7 +273,7 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
         flatmpc_qp_set_mu(qp, flatmpc_L, mu);
 #endif
     } else if (mu == FLATMPC_R(0.0)) {
-        memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
+        use_offline_factor(qp);
     } else {
         factor_at(qp->J, mu);
     }
@@ -477,7 +480,7 @@ static int status_of_qp(flatmpc_qp_status st) {
 static int predict(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *sol) {
     flatmpc_qp *qp = &ws->qp;
     flatmpc_real mu = FLATMPC_R(0.0);
-    if (ws->n_search_active > 0) memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
+    use_offline_factor(qp); /* J0 even without warm rows: qp->J may hold a factor of H + mu L'L */
     flatmpc_qp_start(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active, 0);
     ellipsoid_terms(ws, qp->z);
 #ifdef FLATMPC_LOWRANK
