@@ -17,7 +17,16 @@ import numpy as np
 import pytest
 
 from flatmpc.bench import run_benchmark
-from flatmpc.codegen import STATIC_LIB, build, generate, mu_factor, objective_bound_data, z_rows_reduced
+from flatmpc.codegen import (
+    STATIC_LIB,
+    build,
+    generate,
+    infeasibility_certificates,
+    mu_factor,
+    nominal_of,
+    objective_bound_data,
+    z_rows_reduced,
+)
 from flatmpc.errors import SolverUnavailableError
 from flatmpc.mpc import CondensedQCQP, MpcSolution, build_condensed
 from flatmpc.sets import Polytope
@@ -40,9 +49,9 @@ def qp(design: TubeDesign) -> CondensedQCQP:
 
 
 @pytest.fixture(scope="module")
-def built(qp: CondensedQCQP, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def built(qp: CondensedQCQP, design: TubeDesign, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("codegen")
-    generate(qp, out)
+    generate(qp, out, nominal=nominal_of(design, qp))
     build(out)
     return out
 
@@ -199,6 +208,71 @@ def test_infeasibility_certificate_agrees_and_shortens_the_proof(
             steps["certificate"] += sol.iterations
             steps["plain"] += ref.iterations
     assert steps["plain"] > 0 and steps["certificate"] < 0.8 * steps["plain"]
+
+
+def _gauge(qp: CondensedQCQP, parameter: np.ndarray, eps_f: float, u: np.ndarray) -> float:
+    """``max t`` such that ``t u`` is a feasible error (the QCQP has a point), by Clarabel."""
+    import clarabel
+    from scipy import sparse
+
+    m, n = qp.m, qp.n
+    A = np.zeros((m + 1 + 7, n + 1))
+    A[:m, :n], A[:m, n] = qp.A, -qp.Bp[:, :6] @ u
+    A[m, n] = 1.0
+    A[m + 2 :, :n] = -qp.L
+    b = np.concatenate([qp.b0 + qp.Bp[:, 6:] @ parameter, [1e3, np.sqrt(eps_f)], np.zeros(6)])
+    q = np.zeros(n + 1)
+    q[-1] = -1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
+    cones = [clarabel.NonnegativeConeT(m + 1), clarabel.SecondOrderConeT(7)]
+    sol = clarabel.DefaultSolver(sparse.csc_matrix((n + 1, n + 1)), q, sparse.csc_matrix(A), b, cones, settings).solve()
+    return float(sol.x[-1])
+
+
+def test_precheck_never_refuses_a_feasible_state(
+    qp: CondensedQCQP, solver: CompiledSolver, reference: ExactReference, design: TubeDesign
+) -> None:
+    """On rays other than those the certificates were made from: just inside the boundary of the
+    feasible errors (gauge 1 - 1e-5) no certificate is below zero and the solver (pre-check on)
+    returns the arbiter's OPTIMAL; just outside (1 + 1e-3) both say INFEASIBLE."""
+    p, eps_f = nominal_of(design, qp) or (design.V_star.b, design.eps_f)
+    Cx, Cp, c0, cn, _, _ = infeasibility_certificates(qp, p, eps_f)
+    assert len(c0) >= 100
+    rng = np.random.default_rng(7)
+    for _ in range(25):
+        u = rng.normal(size=6)
+        u /= np.linalg.norm(u)
+        t = _gauge(qp, p, eps_f, u)
+        inside, outside = (1.0 - 1e-5) * t * u, (1.0 + 1e-3) * t * u
+        assert np.min(c0 + Cx @ inside + Cp @ p + cn * np.sqrt(eps_f)) >= -1e-9
+        for x, expected in ((inside, SolveStatus.OPTIMAL), (outside, SolveStatus.INFEASIBLE)):
+            ref = reference.solve(x, design.V_star.b, eps_f)
+            if ref.status is SolveStatus.NUMERICAL_FAILURE:
+                continue
+            assert ref.status is expected, f"x~ = {x.tolist()}"
+            assert solver.solve(x, design.V_star.b, eps_f, warm=False).status is expected, f"x~ = {x.tolist()}"
+
+
+def test_precheck_refuses_clearly_infeasible_states_before_any_qp(
+    qp: CondensedQCQP, solver: CompiledSolver, reference: ExactReference, design: TubeDesign, tmp_path: Path
+) -> None:
+    """At twice the boundary the pre-check proves infeasibility with no active-set step, where the
+    same build without it (-DFLATMPC_NO_PRECHECK) needs QPs; both agree with the arbiter."""
+    generate(qp, tmp_path, nominal=nominal_of(design, qp))
+    build(tmp_path, defines=("FLATMPC_NO_PRECHECK",))
+    plain = CompiledSolver(tmp_path, qp)
+    p, eps_f = design.V_star.b, design.eps_f
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        u = rng.normal(size=6)
+        u /= np.linalg.norm(u)
+        x = 2.0 * _gauge(qp, p, eps_f, u) * u
+        assert reference.solve(x, p, eps_f).status is SolveStatus.INFEASIBLE
+        fast, slow = solver.solve(x, p, eps_f, warm=False), plain.solve(x, p, eps_f, warm=False)
+        assert fast.status is SolveStatus.INFEASIBLE and fast.iterations == 0, f"x~ = {x.tolist()}"
+        assert slow.status is SolveStatus.INFEASIBLE and slow.iterations > 0, f"x~ = {x.tolist()}"
 
 
 @pytest.mark.parametrize("mu_over_scale", [0.0, 1e-6, 1e-2, 1.0, 1e3, 1e8])

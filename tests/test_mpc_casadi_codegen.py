@@ -49,9 +49,9 @@ def casadi_built(design: TubeDesign, qp: CondensedQCQP, tmp_path_factory: pytest
 
 
 @pytest.fixture(scope="module")
-def ours_built(qp: CondensedQCQP, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def ours_built(qp: CondensedQCQP, design: TubeDesign, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("codegen")
-    codegen.generate(qp, out)
+    codegen.generate(qp, out, nominal=codegen.nominal_of(design, qp))
     codegen.build(out)
     return out
 
