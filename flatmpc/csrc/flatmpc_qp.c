@@ -173,6 +173,7 @@ static void project(flatmpc_qp *qp, const flatmpc_rows *A, int i) {
 }
 
 #define SCAN_BLOCK FLATMPC_SCAN_BLOCK
+typedef char flatmpc_scan_block_check[SCAN_BLOCK == 16 ? 1 : -1]; /* most_violated's maximum of 16 */
 
 void flatmpc_qp_prepare(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b) {
     int blk = 0;
@@ -209,13 +210,20 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
             const int c1 = c0 + SCAN_BLOCK < rows ? c0 + SCAN_BLOCK : rows;
             /* the block's violations first (a branch-free loop that vectorises), then, only if
              * one beats the current worst, the search for it among the inactive rows */
-            flatmpc_real sv[SCAN_BLOCK], top = -INFINITY;
+            flatmpc_real sv[SCAN_BLOCK], top;
             for (int r = c0; r < c1; ++r) {
                 flatmpc_real s = -b[r0 + r];
                 for (int k = 0; k < W; ++k) s += val[k * rows + r] * zg[k];
                 sv[r - c0] = s;
             }
-            for (int r = 0; r < c1 - c0; ++r) top = sv[r] > top ? sv[r] : top;
+            if (c1 - c0 < SCAN_BLOCK)
+                for (int r = c1 - c0; r < SCAN_BLOCK; ++r) sv[r] = -INFINITY;
+            flatmpc_real m8[8], m4[4]; /* the block's maximum by elementwise maxima (vectorise) */
+            for (int r = 0; r < 8; ++r) m8[r] = sv[r] > sv[r + 8] ? sv[r] : sv[r + 8];
+            for (int r = 0; r < 4; ++r) m4[r] = m8[r] > m8[r + 4] ? m8[r] : m8[r + 4];
+            m4[0] = m4[0] > m4[2] ? m4[0] : m4[2];
+            m4[1] = m4[1] > m4[3] ? m4[1] : m4[3];
+            top = m4[0] > m4[1] ? m4[0] : m4[1];
             if (!(top > worst)) continue;
             for (int r = c0; r < c1; ++r) {
                 if (sv[r - c0] > worst && !qp->is_active[r0 + r]) {
