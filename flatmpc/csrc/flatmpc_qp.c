@@ -37,6 +37,9 @@
 
 #ifdef FLATMPC_LOWRANK
 #define NX FLATMPC_NX
+#ifndef FLATMPC_LOWRANK_REFRESH
+#define FLATMPC_LOWRANK_REFRESH 24
+#endif
 /* K <- the Cholesky factor of I / mu + S (lower, row-major) */
 static void lowrank_refresh(flatmpc_qp *qp) {
     flatmpc_real *K = qp->K;
@@ -75,6 +78,7 @@ static void lowrank_rank1(flatmpc_qp *qp, int j, flatmpc_real sign) {
         for (int i = 0; i < NZ; ++i) Ma[i] += se * Jj[i];
     }
     qp->k_stale = 1; /* K at its next use: drops often come in a row */
+    qp->sm_updates += 1;
 }
 
 /* S, M from scratch on the current active set */
@@ -89,6 +93,7 @@ static void lowrank_full(flatmpc_qp *qp) {
             for (int i = 0; i < NZ; ++i) Ma[i] += e[a] * Jj[i];
         }
     }
+    qp->sm_updates = 0;
     lowrank_refresh(qp);
 }
 
@@ -307,7 +312,7 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
     qp->is_active[index] = 1;
     qp->q = q + 1;
 #ifdef FLATMPC_LOWRANK
-    if (qp->mu > FLATMPC_R(0.0)) lowrank_rank1(qp, q, -FLATMPC_R(1.0));
+    if (qp->sm_updates >= 0) lowrank_rank1(qp, q, -FLATMPC_R(1.0));
 #endif
 }
 
@@ -344,7 +349,7 @@ static void drop_constraint(flatmpc_qp *qp, int k) {
     }
     qp->q = q - 1;
 #ifdef FLATMPC_LOWRANK
-    if (qp->mu > FLATMPC_R(0.0)) lowrank_rank1(qp, q - 1, FLATMPC_R(1.0));
+    if (qp->sm_updates >= 0) lowrank_rank1(qp, q - 1, FLATMPC_R(1.0));
 #endif
 }
 
@@ -429,6 +434,7 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
 #ifdef FLATMPC_LOWRANK
     qp->mu = FLATMPC_R(0.0);
     qp->e_valid = 0; /* E = J' L' when first needed (set_mu, secular_terms), then kept */
+    qp->sm_updates = -1; /* S, M from the first set_mu on, then kept */
 #endif
     memset(qp->z, 0, sizeof(qp->z));
     memset(qp->is_active, 0, sizeof(qp->is_active));
@@ -569,7 +575,11 @@ flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const
 void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu) {
     if (mu > FLATMPC_R(0.0)) lowrank_ensure_e(qp, L);
     qp->mu = mu;
-    if (mu > FLATMPC_R(0.0)) lowrank_full(qp);
+    if (mu <= FLATMPC_R(0.0)) return;
+    /* S and M do not depend on mu: kept by rank-1 terms since the last full computation, redone
+     * after FLATMPC_LOWRANK_REFRESH of them (the downdates lose digits as they accumulate) */
+    if (qp->sm_updates < 0 || qp->sm_updates > FLATMPC_LOWRANK_REFRESH) lowrank_full(qp);
+    else lowrank_refresh(qp);
 }
 
 void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatmpc_real *b, flatmpc_real *S,

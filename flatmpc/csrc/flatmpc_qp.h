@@ -78,6 +78,7 @@ typedef struct {
     flatmpc_real mu;                    /* low-rank mode when > 0 (see above)               */
     int e_valid;                        /* E below belongs to the current J                 */
     int k_stale;                        /* K below lags S (refreshed at its next use)       */
+    int sm_updates;                     /* rank-1 terms in S, M since computed; -1: none yet */
     const flatmpc_real *L;              /* (6, n) row-major                                 */
     flatmpc_real E[FLATMPC_NZ * FLATMPC_NX]; /* (n, 6) row-major: J' L'                      */
     flatmpc_real S[FLATMPC_NX * FLATMPC_NX]; /* E2' E2 (6, 6)                                 */
