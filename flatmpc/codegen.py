@@ -173,7 +173,9 @@ def status_header(nz: int, plan_len: int, solver: str = "flatmpc") -> str:
     )
 
 
-def _dims_header(qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Function, ...], n_certs: int = 0) -> str:
+def _dims_header(
+    qp: CondensedQCQP, rows: RowGroups, functions: tuple[ca.Function, ...], n_certs: int = 0
+) -> str:
     sz_w = max(1, *(int(f.sz_w()) for f in functions))
     sz_iw = max(1, *(int(f.sz_iw()) for f in functions))
     defines = {
@@ -369,13 +371,21 @@ def infeasibility_certificates(
         ca = 1e-12 * (
             np.abs(qp.b0) @ lam + np.sum(np.abs(Bx.T) @ lam) + np.sum(np.abs(Bv.T) @ lam) + np.linalg.norm(c)
         )
-        out.append((Bx.T @ lam, Bv.T @ lam, float(lam @ qp.b0), float(np.linalg.norm(c)), float(rn), float(ca)))
+        out.append(
+            (Bx.T @ lam, Bv.T @ lam, float(lam @ qp.b0), float(np.linalg.norm(c)), float(rn), float(ca))
+        )
     if not out:
         z = np.zeros((0, NX))
         return z, np.zeros((0, qp.m_p)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0)
     cols = list(zip(*out, strict=True))
-    return (np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]), np.array(cols[4]),
-            np.array(cols[5]))
+    return (
+        np.array(cols[0]),
+        np.array(cols[1]),
+        np.array(cols[2]),
+        np.array(cols[3]),
+        np.array(cols[4]),
+        np.array(cols[5]),
+    )
 
 
 def nominal_of(design: Any, qp: CondensedQCQP) -> tuple[Array, float] | None:

@@ -227,7 +227,9 @@ def _gauge(qp: CondensedQCQP, parameter: np.ndarray, eps_f: float, u: np.ndarray
     settings.verbose = False
     settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
     cones = [clarabel.NonnegativeConeT(m + 1), clarabel.SecondOrderConeT(7)]
-    sol = clarabel.DefaultSolver(sparse.csc_matrix((n + 1, n + 1)), q, sparse.csc_matrix(A), b, cones, settings).solve()
+    sol = clarabel.DefaultSolver(
+        sparse.csc_matrix((n + 1, n + 1)), q, sparse.csc_matrix(A), b, cones, settings
+    ).solve()
     return float(sol.x[-1])
 
 
@@ -252,7 +254,9 @@ def test_precheck_never_refuses_a_feasible_state(
             if ref.status is SolveStatus.NUMERICAL_FAILURE:
                 continue
             assert ref.status is expected, f"x~ = {x.tolist()}"
-            assert solver.solve(x, design.V_star.b, eps_f, warm=False).status is expected, f"x~ = {x.tolist()}"
+            assert solver.solve(x, design.V_star.b, eps_f, warm=False).status is expected, (
+                f"x~ = {x.tolist()}"
+            )
 
 
 def test_precheck_refuses_clearly_infeasible_states_before_any_qp(
