@@ -18,6 +18,15 @@
  * QP is solved at that mu, inside a bracket [lo, hi] with bisection as the safeguard.
  * If y stays above eps_f up to mu_max the ellipsoid cannot be reached: infeasible.
  *
+ * Low-rank mode (double builds, flatmpc_qp.h; -DFLATMPC_NO_LOWRANK leaves it out): after the
+ * first QP the search keeps its active set and factor of H, and each next QP, and each move on
+ * a fixed active set, works at the new mu through 6 x 6 systems; only a QP that fails there is
+ * solved again as above (a rank-6 factor of H + mu L'L and the active set re-added).
+ *
+ * Pre-check (double builds with certificates from codegen, -DFLATMPC_NO_PRECHECK leaves it
+ * out): before any QP of a cold start, stored Farkas certificates (precheck_infeasible) refuse
+ * most infeasible states in a few hundred flops.
+ *
  * Infeasibility certificate (double build; -DFLATMPC_NO_CERTIFICATE leaves it out): weak duality of the QCQP gives, for every mu >= 0,
  *     min { 0.5 z'Hz : A z <= b, ||L z||^2 <= eps_f } >= f(mu) - 0.5 mu eps_f,
  * f(mu) the QP optimum at mu, while a feasible QCQP has its optimum below U, a bound on 0.5 z'Hz
