@@ -213,6 +213,16 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
         for (int c0 = 0; c0 < rows; c0 += SCAN_BLOCK, ++blk) {
             if (norm - qp->block_min_b[blk] < worst - QP_VIOLATION_TOL) continue;
             const int c1 = c0 + SCAN_BLOCK < rows ? c0 + SCAN_BLOCK : rows;
+#ifdef FLATMPC_COMPACT_SCAN /* row by row: less code for a flash-limited target, the same row */
+            for (int r = c0; r < c1; ++r) {
+                flatmpc_real s = -b[r0 + r];
+                for (int k = 0; k < W; ++k) s += val[k * rows + r] * zg[k];
+                if (s > worst && !qp->is_active[r0 + r]) {
+                    worst = s;
+                    p = r0 + r;
+                }
+            }
+#else
             /* the block's violations first (a branch-free loop that vectorises), then, only if
              * one beats the current worst, the search for it among the inactive rows */
             flatmpc_real sv[SCAN_BLOCK], top;
@@ -236,6 +246,7 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
                     p = r0 + r;
                 }
             }
+#endif
         }
     }
     return p;
