@@ -60,6 +60,11 @@ CASADI_FILE = "flatmpc_casadi.c"
 DIMS_HEADER = "flatmpc_dims.h"
 STATUS_HEADER = "flatmpc_status.h"
 BASE_CFLAGS = ("-std=c99", "-O3", "-Wall", "-Werror", "-fPIC")
+# the solver's own sources only (not the onboard step): fused multiply-adds (-std=c99 turns
+# contraction off), no errno from sqrt, no FP traps, unrolled short loops. The answers stay
+# exact to the arbiter's 1e-6 (the bench, the 10,000-state test); callgrind, -march=native:
+# warm p99 202 k -> 166 k instructions, cold-random p99 837 k -> 708 k
+SOLVER_CFLAGS = ("-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-funroll-loops")
 # flatmpc_real (flatmpc_real.h): the C type and the extra flags of each precision
 PRECISIONS: dict[str, tuple[type[ctypes.c_double] | type[ctypes.c_float], tuple[str, ...]]] = {
     "double": (ctypes.c_double, ()),
@@ -550,6 +555,7 @@ def build(
         raise CodegenError(f"C compiler {cc!r} not found; install gcc to build the solver")
     flags = [
         *BASE_CFLAGS,
+        *SOLVER_CFLAGS,
         *PRECISIONS[precision][1],
         *(["-march=native"] if native else []),
         *(f"-D{d}" for d in defines),
