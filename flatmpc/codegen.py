@@ -435,6 +435,15 @@ def _shifted_rows(qp: CondensedQCQP) -> Array:
     return shifted
 
 
+def _z_groups_split(Zg: Array, start: Array) -> bool:
+    """True when the reduced Z rows ``Zg`` (m_z, 6) of different row groups (``start``, the
+    first row of each) touch disjoint coordinates of ``y`` (P0 block diagonal per axis)."""
+    m_z = len(Zg)
+    bounds = [int(r) for r in start if r < m_z] + [m_z]
+    supports = [np.any(Zg[a:b] != 0.0, axis=0) for a, b in itertools.pairwise(bounds)]
+    return not any(np.any(u & v) for i, u in enumerate(supports) for v in supports[i + 1 :])
+
+
 def _data_header(qp: CondensedQCQP, rows: RowGroups, cert_lines: list[str]) -> str:
     mu_scale = float(np.trace(qp.H) / np.sum(qp.L**2))
     F, G, s = mu_factor(qp)
@@ -458,6 +467,9 @@ def _data_header(qp: CondensedQCQP, rows: RowGroups, cert_lines: list[str]) -> s
         "/* C^{-T} (6, 6) row-major: x*_0 = C^{-T} y; 1 / ||g_i||: distances in y */\n",
         _c_array("flatmpc_real", "flatmpc_Z_CinvT", CinvT),
         _c_array("flatmpc_real", "flatmpc_Z_ginv", 1.0 / np.linalg.norm(Zg, axis=1)),
+        "/* 1: the Z rows of different row groups have disjoint supports in y (z_guess solves the\n"
+        " * groups one by one on their own rows) */\n",
+        f"#define FLATMPC_Z_GROUPS_SPLIT {int(_z_groups_split(Zg, rows.start))}\n",
         "#endif\n",
         "/* the infeasibility certificate (codegen.objective_bound_data; left out of a float build\n"
         " * and by -DFLATMPC_NO_CERTIFICATE): ||x*_0|| <= ||x~|| + Z_RADIUS, +-v_k <= bound_C[2k or\n"

@@ -692,45 +692,54 @@ static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const i
  * active rows into active and returns their number: only a start, the full QP decides. */
 static int z_guess(const flatmpc_real *b, int *active) {
     flatmpc_real y[NX] = {FLATMPC_R(0.0)}, u[NX], r[NX], c[NX], dz[NX];
-    int q = 0, g = 0;
+    /* active[base:q]: the rows of group g. With the groups' rows orthogonal in y (disjoint
+     * supports, FLATMPC_Z_GROUPS_SPLIT) the rows of the groups before are final and take no
+     * part in the steps (their entries of K^{-1} Gw' g_p are exactly 0): 2 x 2 systems, not 6 x 6 */
+    int q = 0, g = 0, base = 0;
     for (int step = 0; step < Z_GUESS_MAX_STEPS;) {
         flatmpc_real slack;
-        const int p = z_most_violated(b, y, active, q, g, &slack);
-        if (p < 0 && flatmpc_A_start[++g] < FLATMPC_Z_ROWS) continue;
+        int *act = active + base, n = q - base;
+        const int p = z_most_violated(b, y, act, n, g, &slack);
+        if (p < 0 && flatmpc_A_start[++g] < FLATMPC_Z_ROWS) {
+            base = FLATMPC_Z_GROUPS_SPLIT ? q : 0;
+            continue;
+        }
         if (p < 0) return q;
         const flatmpc_real *gp = flatmpc_Z_g + p * NX;
         flatmpc_real up = FLATMPC_R(0.0);
         for (; step < Z_GUESS_MAX_STEPS; ++step) {
             /* r = K^{-1} Gw' g_p (dual direction), dz = Gw r - g_p (primal, orthogonal to Gw) */
-            for (int k = 0; k < q; ++k) c[k] = flatmpc_dot(flatmpc_Z_g + active[k] * NX, gp, NX);
-            gram_solve(active, q, c, r);
+            for (int k = 0; k < n; ++k) c[k] = flatmpc_dot(flatmpc_Z_g + act[k] * NX, gp, NX);
+            gram_solve(act, n, c, r);
             for (int i = 0; i < NX; ++i) {
                 dz[i] = -gp[i];
-                for (int k = 0; k < q; ++k) dz[i] += r[k] * flatmpc_Z_g[active[k] * NX + i];
+                for (int k = 0; k < n; ++k) dz[i] += r[k] * flatmpc_Z_g[act[k] * NX + i];
             }
             const flatmpc_real tail = flatmpc_dot(dz, dz, NX);
             const int has_primal = tail > Z_GUESS_DEPENDENT_TOL * flatmpc_dot(gp, gp, NX);
             const flatmpc_real t_full = has_primal ? slack / tail : INFINITY;
             flatmpc_real t_part = INFINITY;
             int blocking = -1;
-            for (int k = 0; k < q; ++k)
+            for (int k = 0; k < n; ++k)
                 if (r[k] > FLATMPC_R(0.0) && u[k] / r[k] < t_part) t_part = u[k] / r[k], blocking = k;
             if (blocking < 0 && !has_primal) return q;
             const flatmpc_real t = t_full < t_part ? t_full : t_part;
-            for (int k = 0; k < q; ++k) u[k] -= t * r[k];
+            for (int k = 0; k < n; ++k) u[k] -= t * r[k];
             up += t;
             if (has_primal) {
                 for (int i = 0; i < NX; ++i) y[i] += t * dz[i];
                 slack -= t * tail;
             }
             if (t_full <= t_part) {
-                active[q] = p;
-                u[q++] = up;
+                act[n] = p;
+                u[n++] = up;
+                q = base + n;
                 ++step;
                 break;
             }
-            active[blocking] = active[q - 1];
-            u[blocking] = u[--q];
+            act[blocking] = act[n - 1];
+            u[blocking] = u[--n];
+            q = base + n;
         }
     }
     return q;
@@ -770,14 +779,21 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
     const int use_warm = warm && ws->has_warm && ws->warm_mu == FLATMPC_R(0.0);
     ws->spent = use_warm ? FLATMPC_QP_SOLVE_COST : 0; /* the prediction costs about one QP */
 #ifndef FLATMPC_NO_COLD_GUESS
-    ws->n_search_active = use_warm ? 0 : z_guess(ws->b, ws->search_active);
+    /* the Z rows of a warm start, too, come from the guess at this x~ (the shifted Z rows of the
+     * last step were worse: the full QP walked Z's facets from them, e.g. 33 steps where the
+     * guess needs none); the warm start adds the shifted V* (and state-box) rows */
+    ws->n_search_active = z_guess(ws->b, ws->search_active);
 #else
     ws->n_search_active = 0; /* cold: the full QP walks Z's facets from the empty set */
 #endif
     for (int k = 0; use_warm && k < ws->n_warm_active; ++k) {
         const int row = warm == FLATMPC_WARM_SHIFTED ? flatmpc_shift[ws->warm_active[k]]
                                                      : ws->warm_active[k];
+#ifndef FLATMPC_NO_COLD_GUESS
+        if (row >= FLATMPC_Z_ROWS) ws->search_active[ws->n_search_active++] = row;
+#else
         if (row >= 0) ws->search_active[ws->n_search_active++] = row;
+#endif
     }
     /* warm: first the prediction on the warm active set; if it fails, the search resumes from
      * its state at mu = 0 */
