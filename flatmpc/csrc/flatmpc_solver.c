@@ -18,6 +18,23 @@
  * QP is solved at that mu, inside a bracket [lo, hi] with bisection as the safeguard.
  * If y stays above eps_f up to mu_max the ellipsoid cannot be reached: infeasible.
  *
+ * Low-rank mode (double builds, flatmpc_qp.h; -DFLATMPC_NO_LOWRANK leaves it out): after the
+ * first QP the search keeps its active set and factor of H, and each next QP, and each move on
+ * a fixed active set, works at the new mu through 6 x 6 systems; only a QP that fails there is
+ * solved again as above (a rank-6 factor of H + mu L'L and the active set re-added).
+ *
+ * Pre-check (double builds with certificates from codegen, -DFLATMPC_NO_PRECHECK leaves it
+ * out): before any QP of a cold start, stored Farkas certificates (precheck_infeasible) refuse
+ * most infeasible states in a few hundred flops.
+ *
+ * Infeasibility certificate (double build; -DFLATMPC_NO_CERTIFICATE leaves it out): weak duality of the QCQP gives, for every mu >= 0,
+ *     min { 0.5 z'Hz : A z <= b, ||L z||^2 <= eps_f } >= f(mu) - 0.5 mu eps_f,
+ * f(mu) the QP optimum at mu, while a feasible QCQP has its optimum below U, a bound on 0.5 z'Hz
+ * over the polytope (objective_bound). So a dual lower bound on f(mu) above U + 0.5 mu eps_f
+ * proves infeasibility. The dual QP's objective is such a bound at every added constraint, so the
+ * QP stops there (its cutoff) long before its optimum, where the search at mu_max used to walk
+ * 100-280 active-set steps; the stop is then checked from the data (dual_bound) before it counts.
+ *
  * Warm start (along a trajectory): the last optimal active set, shifted one stage, is put on
  * the offline mu = 0 factor and moved exactly to its mu as above, with no QP iteration and no
  * factorisation; if that point passes the KKT test it is the answer, otherwise the search
@@ -89,6 +106,7 @@
 #define SECULAR_TOL FLATMPC_R(1e-14)
 #define SECULAR_STEP_TOL FLATMPC_R(1e-15)
 #define JACOBI_OFF_TOL FLATMPC_R(1e-28)
+#define CERTIFICATE_TOL 1e-12 /* relative margin of the infeasibility certificate (rounding of a sum) */
 #ifndef FLATMPC_CHECK_PRIMAL_TOL
 #define FLATMPC_CHECK_PRIMAL_TOL 1e-8
 #endif
@@ -142,26 +160,143 @@ static void factor_at(flatmpc_real *J, flatmpc_real mu) {
     }
 }
 
+/* grad += A_W' u: the active rows of ws->qp weighted by their multipliers */
+static void add_active_normals(const flatmpc_qp *qp, flatmpc_real *grad) {
+    for (int k = 0; k < qp->q; ++k) {
+        const int idx = qp->active[k], g = flatmpc_A_group[idx], r0 = flatmpc_A_start[g];
+        const int rows = flatmpc_A_start[g + 1] - r0;
+        for (int e = 0; e < FLATMPC_ROW_NNZ; ++e)
+            grad[flatmpc_A_col[g * FLATMPC_ROW_NNZ + e]] +=
+                qp->u[k] * flatmpc_A_val[FLATMPC_ROW_NNZ * r0 + e * rows + (idx - r0)];
+    }
+}
+
+#ifdef FLATMPC_CERTIFICATE
+/* A bound on ||z||^2 for every z of the polytope (eq. 23): ||x*_0|| <= ||x~|| + r_Z and |v_k|
+ * bounded by LP duality from vstar_rhs, for each of the N inputs (codegen.objective_bound_data;
+ * the state box only shrinks the polytope). U = 0.5 eig_max(H) times it bounds 0.5 z'Hz. */
+static flatmpc_real z_norm2_bound(const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs) {
+    const flatmpc_real x0 = flatmpc_sqrt(flatmpc_dot(x_tilde, x_tilde, NX)) + FLATMPC_Z_RADIUS;
+    flatmpc_real v2 = FLATMPC_R(0.0);
+    for (int k = 0; k < FLATMPC_NU; ++k) {
+        flatmpc_real vk = FLATMPC_R(0.0);
+        for (int s = 2 * k; s < 2 * k + 2; ++s)
+            vk = flatmpc_max(vk, flatmpc_dot(flatmpc_bound_C + s * FLATMPC_NV_ROWS, vstar_rhs, FLATMPC_NV_ROWS) +
+                                     flatmpc_bound_c0[s]);
+        v2 += vk * vk;
+    }
+    return x0 * x0 + FLATMPC_HORIZON * v2; /* >= ||z||^2 */
+}
+
+#ifdef FLATMPC_PRECHECK
+/* The pre-check: 1 if a stored Farkas certificate (codegen.infeasibility_certificates) proves
+ * the QCQP infeasible: lam >= 0 and c with ||A' lam - L' c|| <= cert_r give, for every feasible
+ * z, lam' b + ||c|| sqrt(eps_f) + cert_r ||z|| >= 0, with lam' b = cert_0 + cert_x . x~ +
+ * cert_p . vstar_rhs. A certificate counts only below minus its margin: cert_r times the bound
+ * on ||z|| over the polytope, the rounding of the stored sums (cert_a) and of this sum. */
+static int precheck_infeasible(flatmpc_workspace *ws, const flatmpc_real *x_tilde, const flatmpc_real *vstar_rhs,
+                               flatmpc_real eps_f, flatmpc_real z_norm2) {
+    const flatmpc_real se = flatmpc_sqrt(eps_f);
+    /* the terms without x~, kept in the workspace while vstar_rhs and eps_f stay the same */
+    int same = ws->cert_valid && ws->cert_eps == eps_f;
+    for (int k = 0; same && k < FLATMPC_NV_ROWS; ++k) same = ws->cert_rhs[k] == vstar_rhs[k];
+    if (!same) {
+        for (int i = 0; i < FLATMPC_N_CERTS; ++i)
+            ws->cert_h[i] = flatmpc_cert_0[i] + flatmpc_dot(flatmpc_cert_p + i * FLATMPC_NV_ROWS, vstar_rhs, FLATMPC_NV_ROWS) +
+                            flatmpc_cert_c[i] * se;
+        memcpy(ws->cert_rhs, vstar_rhs, sizeof(ws->cert_rhs));
+        ws->cert_eps = eps_f;
+        ws->cert_valid = 1;
+    }
+    for (int i = 0; i < FLATMPC_N_CERTS; ++i) {
+        const flatmpc_real *cx = flatmpc_cert_x + i * NX, *cp = flatmpc_cert_p + i * FLATMPC_NV_ROWS;
+        flatmpc_real v = ws->cert_h[i];
+        for (int k = 0; k < NX; ++k) v += cx[k] * x_tilde[k];
+        if (!(v < FLATMPC_R(0.0))) continue;
+        v = flatmpc_cert_0[i] + flatmpc_dot(cx, x_tilde, NX) + flatmpc_dot(cp, vstar_rhs, FLATMPC_NV_ROWS) +
+            flatmpc_cert_c[i] * se; /* from the data again, as the margin below */
+        flatmpc_real abs_sum = flatmpc_fabs(flatmpc_cert_0[i]) + flatmpc_cert_c[i] * se, xn = FLATMPC_R(0.0),
+                     pn = FLATMPC_R(0.0);
+        for (int k = 0; k < NX; ++k) {
+            abs_sum += flatmpc_fabs(cx[k] * x_tilde[k]);
+            xn = flatmpc_max(xn, flatmpc_fabs(x_tilde[k]));
+        }
+        for (int k = 0; k < FLATMPC_NV_ROWS; ++k) {
+            abs_sum += flatmpc_fabs(cp[k] * vstar_rhs[k]);
+            pn = flatmpc_max(pn, flatmpc_fabs(vstar_rhs[k]));
+        }
+        const flatmpc_real margin = flatmpc_cert_r[i] * flatmpc_sqrt(z_norm2) +
+                                    flatmpc_cert_a[i] * (FLATMPC_R(1.0) + xn + pn + se) + CERTIFICATE_TOL * abs_sum;
+        if (v + margin < FLATMPC_R(0.0)) return 1;
+    }
+    return 0;
+}
+#endif
+
+/* A lower bound on the QP optimum at mu from the point and multipliers in ws->qp, from the data:
+ * the Lagrangian l(z) = 0.5 z'(H + mu L'L) z + u'(A_W z - b_W) with u >= 0 has its minimum above
+ * l(z) - 0.5 ||r||^2 / eig_min(H), r = grad l(z); -INFINITY if some u < 0. */
+static flatmpc_real dual_bound(flatmpc_workspace *ws, flatmpc_real mu) {
+    const flatmpc_qp *qp = &ws->qp;
+    flatmpc_real r[NZ], l = FLATMPC_R(0.0);
+    ellipsoid_terms(ws, qp->z);
+    for (int i = 0; i < NZ; ++i) {
+        const flatmpc_real hz = flatmpc_dot(flatmpc_H + i * NZ, qp->z, NZ);
+        l += FLATMPC_R(0.5) * qp->z[i] * hz;
+        r[i] = hz + mu * ws->g[i];
+    }
+    l += FLATMPC_R(0.5) * mu * flatmpc_dot(ws->Lz, ws->Lz, NX);
+    for (int k = 0; k < qp->q; ++k) {
+        if (qp->u[k] < FLATMPC_R(0.0)) return -INFINITY;
+        l += qp->u[k] * (flatmpc_row_dot(&A_ROWS, qp->active[k], qp->z) - ws->b[qp->active[k]]);
+    }
+    add_active_normals(qp, r);
+    return l - FLATMPC_R(0.5) * flatmpc_dot(r, r, NZ) / FLATMPC_H_EIG_MIN;
+}
+#endif
+
+/* qp->J <- J0, the offline factor of H */
+static void use_offline_factor(flatmpc_qp *qp) { memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0)); }
+
 /* Solve the QP at mu, warm-started from ws->search_active (or, with resume, from the active
  * set and factor already in ws->qp); on success store the new active set in
- * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. */
-static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, int resume, flatmpc_real *y) {
+ * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. FLATMPC_QP_CUTOFF: the QP's dual
+ * bound proved the QCQP infeasible (file comment). */
+static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmpc_real eps_f, int resume,
+                                  flatmpc_real *y) {
     flatmpc_qp *qp = &ws->qp;
     const int max_iter = qp_allowance(ws);
     qp->iterations = 0;
     if (max_iter == 0) return FLATMPC_QP_ITERATION_LIMIT;
+#ifdef FLATMPC_CERTIFICATE
+    const flatmpc_real cutoff = (ws->objective_bound + FLATMPC_R(0.5) * mu * eps_f) * (FLATMPC_R(1.0) + CERTIFICATE_TOL);
+#else /* no certificate (float: at its mu cap U would be most of the cutoff) */
+    const flatmpc_real cutoff = INFINITY;
+    (void)eps_f;
+#endif
     ws->spent += FLATMPC_QP_SOLVE_COST;
     if (resume) {
-        /* factor and active set left by predict() at mu = 0 */
+        /* the factor and active set left by predict() at mu = 0 or, in low-rank mode, by the
+         * last QP or move of the search: the factor of H, solved at mu through 6 x 6 systems */
+#ifdef FLATMPC_LOWRANK
+        flatmpc_qp_set_mu(qp, flatmpc_L, mu);
+#endif
     } else if (mu == FLATMPC_R(0.0)) {
-        memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
+        use_offline_factor(qp);
     } else {
         factor_at(qp->J, mu);
     }
-    const flatmpc_qp_status st =
-        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter)
+    flatmpc_qp_status st =
+        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter, cutoff)
                : flatmpc_qp_solve(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active,
-                                  max_iter);
+                                  max_iter, cutoff);
+#ifdef FLATMPC_CERTIFICATE
+    if (st == FLATMPC_QP_CUTOFF && !(dual_bound(ws, mu) > cutoff)) { /* not proved: finish the QP */
+        const int steps = qp->iterations;
+        st = flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter - steps, INFINITY);
+        qp->iterations += steps;
+    }
+#endif
     ws->spent += qp->iterations;
     if (st != FLATMPC_QP_OPTIMAL) return st;
     memcpy(ws->search_active, qp->active, sizeof(int) * (size_t)qp->q);
@@ -278,11 +413,71 @@ static int parametric_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_re
     return 0;
 }
 
+#ifdef FLATMPC_LOWRANK
+/* y(mu) = ||w||^2, w = (I + mu S)^{-1} c, and dy/dmu = -2 w' (I + mu S)^{-1} S w, by a Cholesky
+ * factor of I + mu S (6 x 6, symmetric positive definite for mu >= 0) */
+static flatmpc_real secular_chol(const flatmpc_real S[NX][NX], const flatmpc_real c[NX], flatmpc_real mu,
+                                 flatmpc_real *dy) {
+    flatmpc_real K[NX][NX], w[NX], t[NX];
+    for (int i = 0; i < NX; ++i)
+        for (int j = 0; j <= i; ++j) {
+            flatmpc_real v = (i == j ? FLATMPC_R(1.0) : FLATMPC_R(0.0)) + mu * S[i][j];
+            for (int k = 0; k < j; ++k) v -= K[i][k] * K[j][k];
+            K[i][j] = i == j ? flatmpc_sqrt(flatmpc_max(v, FLATMPC_R(0.0))) : v / K[j][j];
+        }
+    for (int pass = 0; pass < 2; ++pass) { /* w = K^{-1} c, then t = K^{-1} S w */
+        flatmpc_real *x = pass == 0 ? w : t;
+        for (int i = 0; i < NX; ++i) {
+            x[i] = pass == 0 ? c[i] : flatmpc_dot(S[i], w, NX);
+            for (int k = 0; k < i; ++k) x[i] -= K[i][k] * x[k];
+            x[i] /= K[i][i];
+        }
+        for (int i = NX - 1; i >= 0; --i) {
+            for (int k = i + 1; k < NX; ++k) x[i] -= K[k][i] * x[k];
+            x[i] /= K[i][i];
+        }
+    }
+    *dy = -FLATMPC_R(2.0) * flatmpc_dot(w, t, NX);
+    return flatmpc_dot(w, w, NX);
+}
+
+/* parametric_step in low-rank mode: on the active set in ws->qp (its factor one of H), the mu
+ * where ||L z(mu)||^2 = eps_f, L z(mu) = (I + mu S)^{-1} c (flatmpc_qp_secular_terms), or mu = 0
+ * if y(0) <= eps_f; moves z, u there (no drops). y is non-increasing in mu: the root is
+ * bracketed in [0, mu_max] (Newton on y^{-1/2}, bisection as the safeguard, as secular_root),
+ * and -1 is returned if y(mu_max) > eps_f (the search then goes to mu_max). */
+static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real *mu_next) {
+    flatmpc_qp *qp = &ws->qp;
+    flatmpc_real S[NX][NX], c[NX], dy, mu = FLATMPC_R(0.0);
+    flatmpc_qp_secular_terms(qp, flatmpc_L, ws->b, &S[0][0], c);
+    flatmpc_real lo = FLATMPC_R(0.0), hi = MU_MAX_FACTOR * FLATMPC_MU_SCALE; /* y(lo) > eps_f >= y(hi) */
+    if (secular_chol(S, c, FLATMPC_R(0.0), &dy) > eps_f) {
+        if (secular_chol(S, c, hi, &dy) > eps_f) return -1;
+        for (int it = 0; it < SECULAR_MAX_ITER; ++it) {
+            const flatmpc_real y = secular_chol(S, c, mu, &dy);
+            if (flatmpc_fabs(y - eps_f) <= SECULAR_TOL * eps_f) break;
+            if (y > eps_f) lo = mu;
+            else hi = mu;
+            flatmpc_real next = mu - (FLATMPC_R(1.0) / flatmpc_sqrt(y) - FLATMPC_R(1.0) / flatmpc_sqrt(eps_f)) /
+                                         (-FLATMPC_R(0.5) * dy / (y * flatmpc_sqrt(y)));
+            if (!(next > lo && next < hi)) next = FLATMPC_R(0.5) * (lo + hi);
+            if (flatmpc_fabs(next - mu) <= SECULAR_STEP_TOL * flatmpc_fabs(mu)) break;
+            mu = next;
+        }
+    }
+    flatmpc_qp_set_mu(qp, flatmpc_L, mu);
+    flatmpc_qp_equality(qp, ws->b);
+    *mu_next = mu;
+    return 0;
+}
+#endif
+
 static int status_of_qp(flatmpc_qp_status st) {
     switch (st) {
         case FLATMPC_QP_OPTIMAL: return FLATMPC_OPTIMAL;
         case FLATMPC_QP_ITERATION_LIMIT: return FLATMPC_ITERATION_LIMIT;
         case FLATMPC_QP_INFEASIBLE: return FLATMPC_INFEASIBLE;
+        case FLATMPC_QP_CUTOFF: return FLATMPC_INFEASIBLE; /* the certificate of solve_at */
         default: return FLATMPC_NUMERICAL_FAILURE;
     }
 }
@@ -294,26 +489,44 @@ static int status_of_qp(flatmpc_qp_status st) {
 static int predict(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *sol) {
     flatmpc_qp *qp = &ws->qp;
     flatmpc_real mu = FLATMPC_R(0.0);
-    if (ws->n_search_active > 0) memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
+    use_offline_factor(qp); /* J0 even without warm rows: qp->J may hold a factor of H + mu L'L */
     flatmpc_qp_start(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active, 0);
     ellipsoid_terms(ws, qp->z);
+#ifdef FLATMPC_LOWRANK
+    if (flatmpc_dot(ws->Lz, ws->Lz, NX) > eps_f && lowrank_step(ws, eps_f, &mu) != 0) return 0;
+#else
     if (flatmpc_dot(ws->Lz, ws->Lz, NX) > eps_f && parametric_step(ws, eps_f, FLATMPC_R(0.0), &mu) != 0) return 0;
+#endif
     if (!flatmpc_qp_is_optimal(qp, &A_ROWS, ws->b)) return 0;
     sol->mu = mu;
     return 1;
 }
 
-/* The search on mu (see the file comment). Leaves the optimal point in ws->qp, mu in sol. */
-static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu, int resume,
+/* The search on mu (see the file comment). Leaves the optimal point in ws->qp, mu in sol.
+ * Low-rank mode (flatmpc_qp.h; not with legacy): after its first QP the search keeps one active
+ * set and its factor of H, each next QP resuming from the last at the new mu; a QP that fails
+ * there (FLATMPC_QP_LOWRANK_FAILED) is solved again on a factor of H + mu L'L, as is the rest of
+ * the search (legacy). */
+static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu, int resume, int legacy,
                      flatmpc_solution *sol) {
+#ifndef FLATMPC_LOWRANK
+    legacy = 1;
+#endif
     const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
     flatmpc_real lo = FLATMPC_R(0.0), hi = INFINITY; /* y(lo) > eps_f once lo_known; y(hi) < eps_f */
     int lo_known = 0;
     for (sol->qp_solves = 0; sol->qp_solves < FLATMPC_MU_MAX_EVALS;) {
         flatmpc_real y = FLATMPC_R(0.0);
-        const flatmpc_qp_status st = solve_at(ws, mu, resume && sol->qp_solves == 0, &y);
+        const int first = sol->qp_solves == 0;
+        flatmpc_qp_status st = solve_at(ws, mu, eps_f, first ? resume : !legacy, &y);
         sol->qp_solves += 1;
         sol->iterations += ws->qp.iterations;
+        if (st == FLATMPC_QP_LOWRANK_FAILED) { /* again on a factor of H + mu L'L */
+            legacy = 1;
+            st = solve_at(ws, mu, eps_f, 0, &y);
+            sol->qp_solves += 1;
+            sol->iterations += ws->qp.iterations;
+        }
         if (st != FLATMPC_QP_OPTIMAL) return status_of_qp(st);
         sol->mu = mu;
         if (mu == FLATMPC_R(0.0) && y <= eps_f) return FLATMPC_OPTIMAL;
@@ -326,8 +539,12 @@ static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu,
             hi = mu;
         }
         flatmpc_real next = NAN;
-        if (parametric_step(ws, eps_f, mu, &next) == 0 &&
-            flatmpc_qp_is_optimal(&ws->qp, &A_ROWS, ws->b)) {
+#ifdef FLATMPC_LOWRANK
+        const int moved = legacy ? parametric_step(ws, eps_f, mu, &next) : lowrank_step(ws, eps_f, &next);
+#else
+        const int moved = parametric_step(ws, eps_f, mu, &next);
+#endif
+        if (moved == 0 && flatmpc_qp_is_optimal(&ws->qp, &A_ROWS, ws->b)) {
             sol->mu = next; /* KKT of the QP at next on the same active set: the optimum */
             return FLATMPC_OPTIMAL;
         }
@@ -356,8 +573,11 @@ static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *s
 
     /* stationarity: H z + A_W' u + mu L'L z, relative to the largest of its terms */
     flatmpc_real grad[NZ], scale = FLATMPC_R(1.0), dual = FLATMPC_R(0.0);
+    sol->objective = FLATMPC_R(0.0);
     for (int i = 0; i < NZ; ++i) {
-        grad[i] = flatmpc_dot(flatmpc_H + i * NZ, z, NZ) + sol->mu * ws->g[i];
+        const flatmpc_real hz = flatmpc_dot(flatmpc_H + i * NZ, z, NZ);
+        sol->objective += FLATMPC_R(0.5) * z[i] * hz;
+        grad[i] = hz + sol->mu * ws->g[i];
         scale = flatmpc_max(scale, flatmpc_fabs(grad[i]));
     }
     for (int k = 0; k < qp->q; ++k) {
@@ -365,18 +585,12 @@ static int verify(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *s
         if (qp->u[k] < FLATMPC_R(0.0)) dual = flatmpc_max(dual, -qp->u[k]);
         const flatmpc_real s = flatmpc_row_dot(&A_ROWS, idx, z) - ws->b[idx];
         complementarity = flatmpc_max(complementarity, flatmpc_fabs(s) * qp->u[k] / scale);
-        const int g = flatmpc_A_group[idx], r0 = flatmpc_A_start[g];
-        const int rows = flatmpc_A_start[g + 1] - r0;
-        for (int e = 0; e < FLATMPC_ROW_NNZ; ++e)
-            grad[flatmpc_A_col[g * FLATMPC_ROW_NNZ + e]] +=
-                qp->u[k] * flatmpc_A_val[FLATMPC_ROW_NNZ * r0 + e * rows + (idx - r0)];
     }
+    add_active_normals(qp, grad);
     for (int i = 0; i < NZ; ++i) dual = flatmpc_max(dual, flatmpc_fabs(grad[i]) / scale);
 
     sol->primal_residual = primal;
     sol->dual_residual = dual;
-    sol->objective = FLATMPC_R(0.0);
-    for (int i = 0; i < NZ; ++i) sol->objective += FLATMPC_R(0.5) * z[i] * flatmpc_dot(flatmpc_H + i * NZ, z, NZ);
     const flatmpc_real primal_tol = FLATMPC_R(FLATMPC_CHECK_PRIMAL_TOL);
     const flatmpc_real dual_tol = FLATMPC_R(FLATMPC_CHECK_DUAL_TOL);
     const int ok = primal <= primal_tol && dual <= dual_tol && complementarity <= dual_tol && isfinite(sol->objective);
@@ -391,14 +605,16 @@ static int origin_is_optimal(const flatmpc_real *x_tilde, const flatmpc_real *vs
     for (int i = 0; i < FLATMPC_NV_ROWS; ++i)
         if (!(vstar_rhs[i] >= FLATMPC_R(0.0))) return 0;
     /* group by group (flatmpc_rows layout, as flatmpc_row_dot); the columns of a Z row are < NX,
-     * so x~ stands in for z */
+     * so x~ padded with zeros stands in for z (a group may also hold rows on later columns) */
+    flatmpc_real z[NZ] = {FLATMPC_R(0.0)};
+    memcpy(z, x_tilde, sizeof(flatmpc_real) * NX);
     for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
         const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
         const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
         for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
             const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0 + r;
             flatmpc_real s = flatmpc_Z_b[r0 + r];
-            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows] * x_tilde[col[k]];
+            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows] * z[col[k]];
             if (s < FLATMPC_R(0.0)) return 0;
         }
     }
@@ -436,32 +652,30 @@ static void gram_solve(const int *active, int q, const flatmpc_real *c, flatmpc_
     }
 }
 
-/* The Z row (outside active[0:q]) with the largest violation g_i' y - b_i = a_i' x - b_i
- * (x = C^{-T} y) as a distance in y, or -1 if none exceeds Z_GUESS_TOL; *slack <- its violation.
- * Reads the unit rows group by group (flatmpc_rows layout, as origin_is_optimal). */
-static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q,
+/* The Z row of row group g (outside active[0:q]) with the largest violation g_i' y - b_i =
+ * a_i' x - b_i (x = C^{-T} y) as a distance in y, or -1 if none exceeds Z_GUESS_TOL; *slack <- its
+ * violation. Reads the unit rows of the group (flatmpc_rows layout, as origin_is_optimal). */
+static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q, int g,
                            flatmpc_real *slack) {
-    flatmpc_real x[NX];
+    flatmpc_real x[NZ] = {FLATMPC_R(0.0)}; /* x*_0, padded: the group may hold later columns */
     for (int i = 0; i < NX; ++i) x[i] = flatmpc_dot(flatmpc_Z_CinvT + i * NX, y, NX);
     int p = -1;
     flatmpc_real worst = Z_GUESS_TOL;
-    for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
-        const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
-        const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
-        const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0;
-        flatmpc_real xg[FLATMPC_ROW_NNZ];
-        for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) xg[k] = x[col[k]];
-        for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
-            flatmpc_real s = -b[r0 + r];
-            for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows + r] * xg[k];
-            if (s * flatmpc_Z_ginv[r0 + r] <= worst) continue;
-            int in_active = 0;
-            for (int k = 0; k < q; ++k) in_active |= active[k] == r0 + r;
-            if (in_active) continue;
-            worst = s * flatmpc_Z_ginv[r0 + r];
-            *slack = s;
-            p = r0 + r;
-        }
+    const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
+    const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
+    const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0;
+    flatmpc_real xg[FLATMPC_ROW_NNZ];
+    for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) xg[k] = x[col[k]];
+    for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
+        flatmpc_real s = -b[r0 + r];
+        for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows + r] * xg[k];
+        if (s * flatmpc_Z_ginv[r0 + r] <= worst) continue;
+        int in_active = 0;
+        for (int k = 0; k < q; ++k) in_active |= active[k] == r0 + r;
+        if (in_active) continue;
+        worst = s * flatmpc_Z_ginv[r0 + r];
+        *slack = s;
+        p = r0 + r;
     }
     return p;
 }
@@ -470,48 +684,62 @@ static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const i
  * x*_0: min 0.5 x' P0 x s.t. a_i' x <= b_i, and in y = C' x (P0 = C C') to the projection of
  * 0 onto {g_i' y <= b_i} (flatmpc_data.h). The dual active-set method in these 6 dimensions
  * (Gram matrix refactored at each step, q <= 6) finds its active set for a few hundred flops
- * per step, where the full QP walks the same facets of Z on its (n, n) factor. Writes the
+ * per step, where the full QP walks the same facets of Z on its (n, n) factor. Z is a product
+ * of one polygon per axis and P0 is block diagonal in the same axes (the cost of eq. 22 is the
+ * same per axis; codegen.z_rows_reduced), so the projection splits into one per row group: the
+ * groups are visited in turn, each step reading the rows of one axis only (were the axes
+ * coupled, the guess would only be poorer: the full QP starts from it). Writes the
  * active rows into active and returns their number: only a start, the full QP decides. */
 static int z_guess(const flatmpc_real *b, int *active) {
     flatmpc_real y[NX] = {FLATMPC_R(0.0)}, u[NX], r[NX], c[NX], dz[NX];
-    int q = 0;
+    /* active[base:q]: the rows of group g. With the groups' rows orthogonal in y (disjoint
+     * supports, FLATMPC_Z_GROUPS_SPLIT) the rows of the groups before are final and take no
+     * part in the steps (their entries of K^{-1} Gw' g_p are exactly 0): 2 x 2 systems, not 6 x 6 */
+    int q = 0, g = 0, base = 0;
     for (int step = 0; step < Z_GUESS_MAX_STEPS;) {
         flatmpc_real slack;
-        const int p = z_most_violated(b, y, active, q, &slack);
+        int *act = active + base, n = q - base;
+        const int p = z_most_violated(b, y, act, n, g, &slack);
+        if (p < 0 && flatmpc_A_start[++g] < FLATMPC_Z_ROWS) {
+            base = FLATMPC_Z_GROUPS_SPLIT ? q : 0;
+            continue;
+        }
         if (p < 0) return q;
         const flatmpc_real *gp = flatmpc_Z_g + p * NX;
         flatmpc_real up = FLATMPC_R(0.0);
         for (; step < Z_GUESS_MAX_STEPS; ++step) {
             /* r = K^{-1} Gw' g_p (dual direction), dz = Gw r - g_p (primal, orthogonal to Gw) */
-            for (int k = 0; k < q; ++k) c[k] = flatmpc_dot(flatmpc_Z_g + active[k] * NX, gp, NX);
-            gram_solve(active, q, c, r);
+            for (int k = 0; k < n; ++k) c[k] = flatmpc_dot(flatmpc_Z_g + act[k] * NX, gp, NX);
+            gram_solve(act, n, c, r);
             for (int i = 0; i < NX; ++i) {
                 dz[i] = -gp[i];
-                for (int k = 0; k < q; ++k) dz[i] += r[k] * flatmpc_Z_g[active[k] * NX + i];
+                for (int k = 0; k < n; ++k) dz[i] += r[k] * flatmpc_Z_g[act[k] * NX + i];
             }
             const flatmpc_real tail = flatmpc_dot(dz, dz, NX);
             const int has_primal = tail > Z_GUESS_DEPENDENT_TOL * flatmpc_dot(gp, gp, NX);
             const flatmpc_real t_full = has_primal ? slack / tail : INFINITY;
             flatmpc_real t_part = INFINITY;
             int blocking = -1;
-            for (int k = 0; k < q; ++k)
+            for (int k = 0; k < n; ++k)
                 if (r[k] > FLATMPC_R(0.0) && u[k] / r[k] < t_part) t_part = u[k] / r[k], blocking = k;
             if (blocking < 0 && !has_primal) return q;
             const flatmpc_real t = t_full < t_part ? t_full : t_part;
-            for (int k = 0; k < q; ++k) u[k] -= t * r[k];
+            for (int k = 0; k < n; ++k) u[k] -= t * r[k];
             up += t;
             if (has_primal) {
                 for (int i = 0; i < NX; ++i) y[i] += t * dz[i];
                 slack -= t * tail;
             }
             if (t_full <= t_part) {
-                active[q] = p;
-                u[q++] = up;
+                act[n] = p;
+                u[n++] = up;
+                q = base + n;
                 ++step;
                 break;
             }
-            active[blocking] = active[q - 1];
-            u[blocking] = u[--q];
+            act[blocking] = act[n - 1];
+            u[blocking] = u[--n];
+            q = base + n;
         }
     }
     return q;
@@ -526,11 +754,24 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
         return;
     }
 
+#ifdef FLATMPC_CERTIFICATE
+    const flatmpc_real z_norm2 = z_norm2_bound(x_tilde, vstar_rhs);
+#ifdef FLATMPC_PRECHECK
+    if (!(warm && ws->has_warm) && precheck_infeasible(ws, x_tilde, vstar_rhs, eps_f, z_norm2)) {
+        ws->has_warm = 0;
+        sol->status = FLATMPC_INFEASIBLE;
+        return;
+    }
+#endif
+#endif
     /* b = b0 + Bp [x_tilde; vstar_rhs], exported by CasADi */
     const flatmpc_real *arg[2] = {x_tilde, vstar_rhs};
     flatmpc_real *res[1] = {ws->b};
     if (flatmpc_problem_rhs(arg, res, ws->casadi_iw, ws->casadi_w, 0) != 0) return;
     flatmpc_qp_prepare(&ws->qp, &A_ROWS, ws->b);
+#ifdef FLATMPC_CERTIFICATE
+    ws->objective_bound = FLATMPC_R(0.5) * FLATMPC_H_EIG_MAX * z_norm2;
+#endif
 
     /* Warm only after a solve with the ellipsoid inactive: when it was active, mu and the active
      * set moved between steps so much (measured along closed-loop runs) that the cold search,
@@ -538,19 +779,26 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
     const int use_warm = warm && ws->has_warm && ws->warm_mu == FLATMPC_R(0.0);
     ws->spent = use_warm ? FLATMPC_QP_SOLVE_COST : 0; /* the prediction costs about one QP */
 #ifndef FLATMPC_NO_COLD_GUESS
-    ws->n_search_active = use_warm ? 0 : z_guess(ws->b, ws->search_active);
+    /* the Z rows of a warm start, too, come from the guess at this x~ (the shifted Z rows of the
+     * last step were worse: the full QP walked Z's facets from them, e.g. 33 steps where the
+     * guess needs none); the warm start adds the shifted V* (and state-box) rows */
+    ws->n_search_active = z_guess(ws->b, ws->search_active);
 #else
     ws->n_search_active = 0; /* cold: the full QP walks Z's facets from the empty set */
 #endif
     for (int k = 0; use_warm && k < ws->n_warm_active; ++k) {
         const int row = warm == FLATMPC_WARM_SHIFTED ? flatmpc_shift[ws->warm_active[k]]
                                                      : ws->warm_active[k];
+#ifndef FLATMPC_NO_COLD_GUESS
+        if (row >= FLATMPC_Z_ROWS) ws->search_active[ws->n_search_active++] = row;
+#else
         if (row >= 0) ws->search_active[ws->n_search_active++] = row;
+#endif
     }
     /* warm: first the prediction on the warm active set; if it fails, the search resumes from
      * its state at mu = 0 */
     if (use_warm && predict(ws, eps_f, sol)) sol->status = FLATMPC_OPTIMAL;
-    else sol->status = search_mu(ws, eps_f, FLATMPC_R(0.0), use_warm, sol);
+    else sol->status = search_mu(ws, eps_f, FLATMPC_R(0.0), use_warm, 0, sol);
     if (sol->status == FLATMPC_OPTIMAL) sol->status = verify(ws, eps_f, sol);
     if (sol->status == FLATMPC_NUMERICAL_FAILURE && sol->mu > FLATMPC_R(0.0)) {
         /* refinement: a point moved far by the rank-6 update loses digits (near the feasibility
@@ -558,7 +806,7 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
         const int solves = sol->qp_solves; /* search_mu restarts this count */
         memcpy(ws->search_active, ws->qp.active, sizeof(int) * (size_t)ws->qp.q);
         ws->n_search_active = ws->qp.q;
-        sol->status = search_mu(ws, eps_f, sol->mu, 0, sol);
+        sol->status = search_mu(ws, eps_f, sol->mu, 0, 1, sol);
         sol->qp_solves += solves;
         if (sol->status == FLATMPC_OPTIMAL) sol->status = verify(ws, eps_f, sol);
     }

@@ -10,7 +10,8 @@
  * mu >= 0 of the ellipsoid, found by a search on mu over warm-started dual active-set QPs
  * (flatmpc_qp.h) with an exact rank-6 update of mu on a fixed active set. Every returned point is checked against the original
  * data (primal feasibility incl. the ellipsoid, stationarity, complementarity) before it is
- * reported optimal.
+ * reported optimal; INFEASIBLE comes from the search reaching the multiplier cap or, in a double
+ * build, from a weak-duality certificate checked likewise (flatmpc_solver.c).
  *
  * Implemented by flatmpc_api.c (sizes, budget, input checks, timer: shared by both generated
  * solvers) over flatmpc_solver.c (this core) or flatmpc_casadi_solver.c (CasADi's solver).
@@ -72,6 +73,13 @@ typedef struct {
 /* the layout the Python binding (flatmpc.codegen.solution_struct) was generated with */
 typedef char flatmpc_solution_size_check[sizeof(flatmpc_solution) == FLATMPC_SOLUTION_BYTES ? 1 : -1];
 
+/* the pre-check of infeasibility (flatmpc_solver.c): double builds with certificates, unless
+ * -DFLATMPC_NO_CERTIFICATE or -DFLATMPC_NO_PRECHECK */
+#if !defined(FLATMPC_SOLVER_CASADI) && !defined(FLATMPC_SINGLE) && !defined(FLATMPC_NO_CERTIFICATE) && \
+    !defined(FLATMPC_NO_PRECHECK) && defined(FLATMPC_N_CERTS) && FLATMPC_N_CERTS > 0
+#define FLATMPC_PRECHECK
+#endif
+
 #ifdef FLATMPC_SOLVER_CASADI
 /* the workspace of `flatmpc codegen --solver casadi` (flatmpc_casadi_solver.c): the arguments and
  * results of the CasADi-generated functions; their own memory is static inside the generated code */
@@ -101,6 +109,7 @@ typedef struct {
 typedef struct {
     flatmpc_qp qp;                          /* active-set state of the inner QP            */
     flatmpc_real b[FLATMPC_NC];                   /* constraint right-hand side for this solve   */
+    flatmpc_real objective_bound;                 /* U >= 0.5 z'Hz on the polytope (double only) */
     flatmpc_real Lz[FLATMPC_NX];                  /* L z (6,)                                    */
     flatmpc_real g[FLATMPC_NZ];                   /* L' L z (n,)                                 */
     flatmpc_real M[FLATMPC_NX * FLATMPC_NZ];      /* J2 J2' L' (n, 6) by columns: z's sensitivity  */
@@ -115,6 +124,12 @@ typedef struct {
     int spent;                              /* steps charged so far in this solve          */
     flatmpc_real casadi_w[FLATMPC_CASADI_SZ_W];   /* work of the CasADi-generated evaluations    */
     FLATMPC_CASADI_INT casadi_iw[FLATMPC_CASADI_SZ_IW];
+#ifdef FLATMPC_PRECHECK
+    flatmpc_real cert_h[FLATMPC_N_CERTS];         /* pre-check: the certificates' terms without x~ */
+    flatmpc_real cert_rhs[FLATMPC_NV_ROWS];       /*   for this vstar_rhs and eps_f (cert_valid)  */
+    flatmpc_real cert_eps;
+    int cert_valid;
+#endif
 } flatmpc_workspace;
 #endif
 
