@@ -47,7 +47,7 @@ class FilterUpdate(Enum):
     REJECTED = "rejected"
     """The measurement failed the innovation gate (a jump): prediction only."""
     RESET = "reset"
-    """Too many rejections in a row: re-initialized at the measurement."""
+    """Too many rejections in a row: position re-initialized at the measurement, velocity kept."""
 
 
 @dataclass(frozen=True)
@@ -181,6 +181,15 @@ class PositionVelocityKalman:
         self._rejections = 0
         return self._estimate(t, FilterUpdate.INITIALIZED, math.nan)
 
+    def _reinitialize(self, z: np.ndarray) -> None:
+        """Position at ``z`` after a run of rejections; the velocity stays the predicted one, with
+        its predicted variance (grown over the rejected frames). The position jumped (a marker
+        swap, a knock), the drone did not stop: a velocity of zero here would put a velocity
+        error of the flight speed into ``x~`` (eq. 20), far outside ``Z``, at the next step."""
+        self._s = np.column_stack([z, self._s[:, 1]])
+        self._P = np.diag([self._r, self._P[1, 1]])
+        self._rejections = 0
+
     def _predict(self, t: float, acceleration: np.ndarray | None) -> None:
         dt = t - self._t
         F = transition(dt)
@@ -195,7 +204,7 @@ class PositionVelocityKalman:
         if nis > self._gate:
             self._rejections += 1
             if self._rejections > self.settings.max_rejections:
-                self._initialize(z, t)
+                self._reinitialize(z)
                 return self._estimate(t, FilterUpdate.RESET, nis)
             return self._estimate(t, FilterUpdate.REJECTED, nis)
         self._rejections = 0

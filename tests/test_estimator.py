@@ -180,6 +180,27 @@ def test_jump_is_rejected_then_reset() -> None:
     assert updates[-1].x[0] == pytest.approx(0.2)
 
 
+def test_reset_keeps_the_predicted_velocity() -> None:
+    """A jump in flight (marker swap: the position moves, the motion goes on at 0.5 m/s): after the
+    reset the position is the measurement and the velocity the one the filter had, not zero."""
+    settings = KalmanSettings(max_rejections=3)
+    kf = PositionVelocityKalman(settings)
+    for k in range(100):
+        before = kf.step(np.array([0.005 * k, 0.0, 0.0]), k * DT)
+    assert before.x[1] == pytest.approx(0.5, abs=0.01)
+    offset = np.array([0.2, 0.0, 0.0])
+    after = [kf.step(np.array([0.005 * k, 0.0, 0.0]) + offset, k * DT) for k in range(100, 104)]
+    assert [u.update for u in after] == [FilterUpdate.REJECTED] * 3 + [FilterUpdate.RESET]
+    reset = after[-1]
+    assert reset.x[0] == pytest.approx(0.005 * 103 + 0.2)
+    assert reset.x[1] == pytest.approx(0.5, abs=0.01)
+    assert reset.covariance[0, 0] == pytest.approx(settings.position_std_m**2)
+    assert reset.covariance[1, 1] > before.covariance[1, 1]  # grew over the rejected frames
+    following = [kf.step(np.array([0.005 * k, 0.0, 0.0]) + offset, k * DT) for k in range(104, 110)]
+    assert all(u.update is FilterUpdate.UPDATED for u in following)
+    assert following[-1].x[1] == pytest.approx(0.5, abs=0.01)
+
+
 def test_gate_is_the_chi_square_quantile() -> None:
     settings = KalmanSettings(gate_probability=1e-3)
     assert settings.gate == pytest.approx(chi2.ppf(1 - 1e-3, 3))
