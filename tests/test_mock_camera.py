@@ -2,7 +2,7 @@
 mock's physics thread (a real camera watches a drone that never pauses): the observer integrates
 the mock up to now before it reads the state (:meth:`~firmware_bridge.sim.crtp_server.CrtpServer.catch_up`).
 Without it, a host stall froze the drone in the camera's frames and then made it jump, the
-estimator's gate rejected the jump and reset its velocity to zero mid-flight."""
+estimator's gate rejected the jump and then re-initialized the filter mid-flight."""
 
 from __future__ import annotations
 
