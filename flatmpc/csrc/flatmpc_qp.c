@@ -22,12 +22,11 @@
  * 3e-3 m/s^2 (1e-6: 4e-4, measured on 2000 random states against the double build). The
  * dependence test compares squared norms (1e-7 ~ eps, i.e. directions 3e-4 apart), the
  * blocking test ~10 eps. */
+#define QP_VIOLATION_TOL FLATMPC_QP_TOL   /* optimal when every violation (m) is below this (flatmpc_qp.h) */
 #ifdef FLATMPC_SINGLE
-#define QP_VIOLATION_TOL FLATMPC_R(1e-6)  /* optimal when every violation (m) is below this   */
 #define QP_DEPENDENT_TOL FLATMPC_R(1e-7)  /* ||J2'a||^2 <= tol ||J'a||^2: a in span of actives */
 #define QP_BLOCKING_TOL FLATMPC_R(1e-6)   /* only multipliers decreasing faster than this block */
 #else
-#define QP_VIOLATION_TOL FLATMPC_R(1e-11)
 #define QP_DEPENDENT_TOL FLATMPC_R(1e-12)
 #define QP_BLOCKING_TOL FLATMPC_R(1e-14)
 #endif
@@ -441,6 +440,7 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
                       int n_warm, int drop_negative) {
     qp->q = 0;
     qp->iterations = 0;
+    qp->pending = -1;
     qp->objective = FLATMPC_R(0.0);
 #ifdef FLATMPC_LOWRANK
     qp->mu = FLATMPC_R(0.0);
@@ -464,12 +464,18 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
  * along dz = -h raises the objective by t tail (up + t / 2) (z' Hmu dz = up tail by
  * stationarity, dz' Hmu dz = tail), up the multiplier of p before the step. */
 static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b, int max_iter,
-                                 flatmpc_real cutoff) {
+                                 flatmpc_real cutoff, flatmpc_real tol) {
     for (;;) {
-        const int p = most_violated(qp, A, b);
+        int p = qp->pending;
+        qp->pending = -1;
+        if (p < 0) p = most_violated(qp, A, b);
         if (p < 0) return FLATMPC_QP_OPTIMAL;
 
         flatmpc_real slack = flatmpc_row_dot(A, p, qp->z) - b[p]; /* > 0: violation of a_p' z <= b_p */
+        if (slack <= tol) { /* an estimate (tol > QP_VIOLATION_TOL) ends here */
+            qp->pending = p;
+            return FLATMPC_QP_OPTIMAL;
+        }
         flatmpc_real up = FLATMPC_R(0.0);                         /* multiplier accumulated for p      */
         for (;;) {
             if (++qp->iterations > max_iter) return FLATMPC_QP_ITERATION_LIMIT;
@@ -570,16 +576,23 @@ int flatmpc_qp_is_optimal(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_r
 }
 
 flatmpc_qp_status flatmpc_qp_solve(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                   const int *warm, int n_warm, int max_iter, flatmpc_real cutoff) {
+                                   const int *warm, int n_warm, int max_iter, flatmpc_real cutoff,
+                                   flatmpc_real tol) {
     flatmpc_qp_start(qp, A, b, warm, n_warm, 1);
-    return iterate(qp, A, b, max_iter, cutoff);
+    return iterate(qp, A, b, max_iter, cutoff, tol);
 }
 
 flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                    int max_iter, flatmpc_real cutoff) {
+                                    int max_iter, flatmpc_real cutoff, flatmpc_real tol) {
     qp->iterations = 0;
+    qp->pending = -1;
     if (qp->q > 0) equality_point(qp, b, 1);
-    return iterate(qp, A, b, max_iter, cutoff);
+    return iterate(qp, A, b, max_iter, cutoff, tol);
+}
+
+flatmpc_qp_status flatmpc_qp_continue(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
+                                      int max_iter, flatmpc_real cutoff, flatmpc_real tol) {
+    return iterate(qp, A, b, max_iter, cutoff, tol);
 }
 
 #ifdef FLATMPC_LOWRANK

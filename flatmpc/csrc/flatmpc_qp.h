@@ -74,6 +74,9 @@ typedef struct {
     flatmpc_real objective;             /* 0.5 z' Hmu z = 0.5 ||J1' Hmu z||^2 of the current point */
     int q;                              /* number of active constraints                     */
     int iterations;                     /* add/drop steps of the last solve                 */
+    int pending;                        /* the most violated row a solve with a larger tol
+                                           stopped at, its violation below tol (-1: none, the
+                                           point is optimal); flatmpc_qp_continue starts there */
 #ifdef FLATMPC_LOWRANK
     flatmpc_real mu;                    /* low-rank mode when > 0 (see above)               */
     int e_valid;                        /* E below belongs to the current J                 */
@@ -109,18 +112,35 @@ flatmpc_real flatmpc_max_violation(const flatmpc_rows *A, const flatmpc_real *b,
 void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b, const int *warm,
                       int n_warm, int drop_negative);
 
+/* The violation (a distance: unit rows) below which a point is optimal */
+#ifdef FLATMPC_SINGLE
+#define FLATMPC_QP_TOL FLATMPC_R(1e-6)
+#else
+#define FLATMPC_QP_TOL FLATMPC_R(1e-11)
+#endif
+
 /* Solve from the factor in qp->J; b: (m,). warm: (n_warm,) constraint indices to start from
  * (may be NULL when n_warm == 0). Objective cutoff: the dual method's objective 0.5 z' Hmu z
  * after each added constraint is the dual value at dual-feasible multipliers, a lower bound
  * on the optimum that never decreases; once it exceeds cutoff (INFINITY: never) the solve
- * stops with FLATMPC_QP_CUTOFF, z and u at that point (every active row tight, u >= 0). */
+ * stops with FLATMPC_QP_CUTOFF, z and u at that point (every active row tight, u >= 0).
+ * tol: the largest violation left at FLATMPC_QP_OPTIMAL, FLATMPC_QP_TOL for the optimum; a
+ * larger one stops early at a dual-feasible point whose violations are all below it (an
+ * estimate: qp->pending its most violated row, which flatmpc_qp_continue with FLATMPC_QP_TOL
+ * adds first). */
 flatmpc_qp_status flatmpc_qp_solve(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                   const int *warm, int n_warm, int max_iter, flatmpc_real cutoff);
+                                   const int *warm, int n_warm, int max_iter, flatmpc_real cutoff,
+                                   flatmpc_real tol);
 
 /* Solve again from the active set and factor already in qp (after flatmpc_qp_start with
  * drop_negative = 0, or after z, u were moved): restores a dual-feasible start first. */
 flatmpc_qp_status flatmpc_qp_resume(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
-                                    int max_iter, flatmpc_real cutoff);
+                                    int max_iter, flatmpc_real cutoff, flatmpc_real tol);
+
+/* Go on from the point a solve or resume left (dual feasible: its z, u and active set), e.g.
+ * with a smaller tol; qp->iterations keeps counting (max_iter: of the whole solve). */
+flatmpc_qp_status flatmpc_qp_continue(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b,
+                                      int max_iter, flatmpc_real cutoff, flatmpc_real tol);
 
 /* Sensitivity of the solution on the current active set to a low-rank change of the Hessian,
  * Hmu -> Hmu + delta U'U with U (k, n) row-major, k <= FLATMPC_NX: with M = J2 J2' U' (n, k),
@@ -145,8 +165,8 @@ void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatm
 void flatmpc_qp_equality(flatmpc_qp *qp, const flatmpc_real *b);
 #endif
 
-/* 1 if qp->z, qp->u solve the QP on their active set: no violation above the QP
- * tolerance outside it and all multipliers >= 0; else 0. */
+/* 1 if qp->z, qp->u solve the QP on their active set: no violation above FLATMPC_QP_TOL
+ * outside it and all multipliers >= 0; else 0. */
 int flatmpc_qp_is_optimal(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b);
 
 #endif /* FLATMPC_QP_H */

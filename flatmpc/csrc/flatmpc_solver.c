@@ -258,12 +258,39 @@ static flatmpc_real dual_bound(flatmpc_workspace *ws, flatmpc_real mu) {
 /* qp->J <- J0, the offline factor of H */
 static void use_offline_factor(flatmpc_qp *qp) { memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0)); }
 
+/* Estimates (double builds; -DFLATMPC_NO_ESTIMATES leaves them out): the first
+ * FLATMPC_ESTIMATE_QPS QPs of a search stop once no violation exceeds FLATMPC_ESTIMATE_TOL (m, m/s,
+ * m/s^2: unit rows) instead of walking the last facets of Z down to 1e-11 (violations from 1e-2
+ * to 1e-6: a fifth of the active-set steps of the hardest cold starts). An estimate only places
+ * the next mu: it neither ends the search nor moves the bracket (its y was off by up to 6 % at
+ * 2e-2), so a poor one costs QPs, never the answer. It is finished to the QP tolerance where it
+ * may be the answer (y within FLATMPC_ESTIMATE_BAND of eps_f, or y <= eps_f at mu = 0) and at
+ * mu_max. Callgrind on the bench's states (-march=native): cold-random p99 701 k -> 587 k
+ * instructions, max 1.18 M -> 0.98 M; tolerances 3e-3 and 2e-2 were slower, the unlimited
+ * count could cycle between estimates. */
+#if !defined(FLATMPC_SINGLE) && !defined(FLATMPC_NO_ESTIMATES)
+#ifndef FLATMPC_ESTIMATE_TOL
+#define FLATMPC_ESTIMATE_TOL FLATMPC_R(1e-2)
+#endif
+#ifndef FLATMPC_ESTIMATE_BAND
+#define FLATMPC_ESTIMATE_BAND FLATMPC_R(0.05)
+#endif
+#ifndef FLATMPC_ESTIMATE_QPS
+#define FLATMPC_ESTIMATE_QPS 4
+#endif
+#else
+#define FLATMPC_ESTIMATE_TOL FLATMPC_QP_TOL
+#define FLATMPC_ESTIMATE_BAND FLATMPC_R(0.0)
+#define FLATMPC_ESTIMATE_QPS 0
+#endif
+
 /* Solve the QP at mu, warm-started from ws->search_active (or, with resume, from the active
  * set and factor already in ws->qp); on success store the new active set in
  * ws->search_active and set ws->Lz, ws->g and y = ||L z||^2. FLATMPC_QP_CUTOFF: the QP's dual
- * bound proved the QCQP infeasible (file comment). */
+ * bound proved the QCQP infeasible (file comment). estimate: the QP may stop early (above);
+ * ws->qp.pending >= 0 after it says it did. */
 static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmpc_real eps_f, int resume,
-                                  flatmpc_real *y) {
+                                  int estimate, flatmpc_real *y) {
     flatmpc_qp *qp = &ws->qp;
     const int max_iter = qp_allowance(ws);
     qp->iterations = 0;
@@ -272,7 +299,6 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
     const flatmpc_real cutoff = (ws->objective_bound + FLATMPC_R(0.5) * mu * eps_f) * (FLATMPC_R(1.0) + CERTIFICATE_TOL);
 #else /* no certificate (float: at its mu cap U would be most of the cutoff) */
     const flatmpc_real cutoff = INFINITY;
-    (void)eps_f;
 #endif
     ws->spent += FLATMPC_QP_SOLVE_COST;
     if (resume) {
@@ -286,23 +312,33 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
     } else {
         factor_at(qp->J, mu);
     }
+    flatmpc_real tol = estimate ? FLATMPC_ESTIMATE_TOL : FLATMPC_QP_TOL;
     flatmpc_qp_status st =
-        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter, cutoff)
+        resume ? flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter, cutoff, tol)
                : flatmpc_qp_solve(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active,
-                                  max_iter, cutoff);
+                                  max_iter, cutoff, tol);
+    int steps = 0; /* of the passes before the last */
+    for (;;) {
 #ifdef FLATMPC_CERTIFICATE
-    if (st == FLATMPC_QP_CUTOFF && !(dual_bound(ws, mu) > cutoff)) { /* not proved: finish the QP */
-        const int steps = qp->iterations;
-        st = flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter - steps, INFINITY);
-        qp->iterations += steps;
-    }
+        if (st == FLATMPC_QP_CUTOFF && !(dual_bound(ws, mu) > cutoff)) { /* not proved: finish the QP */
+            steps += qp->iterations;
+            st = flatmpc_qp_resume(qp, &A_ROWS, ws->b, max_iter - steps, INFINITY, tol);
+        }
 #endif
+        if (st != FLATMPC_QP_OPTIMAL) break;
+        ellipsoid_terms(ws, qp->z);
+        *y = flatmpc_dot(ws->Lz, ws->Lz, NX);
+        const int settled = flatmpc_fabs(*y - eps_f) > FLATMPC_ESTIMATE_BAND * eps_f &&
+                            !(mu == FLATMPC_R(0.0) && *y <= eps_f) && mu < MU_MAX_FACTOR * FLATMPC_MU_SCALE;
+        if (qp->pending < 0 || settled) break; /* optimal, or an estimate kept as one */
+        tol = FLATMPC_QP_TOL; /* an estimate that may be the answer: finish it */
+        st = flatmpc_qp_continue(qp, &A_ROWS, ws->b, max_iter - steps, cutoff, tol);
+    }
+    qp->iterations += steps;
     ws->spent += qp->iterations;
     if (st != FLATMPC_QP_OPTIMAL) return st;
     memcpy(ws->search_active, qp->active, sizeof(int) * (size_t)qp->q);
     ws->n_search_active = qp->q;
-    ellipsoid_terms(ws, qp->z);
-    *y = flatmpc_dot(ws->Lz, ws->Lz, NX);
     return FLATMPC_QP_OPTIMAL;
 }
 
@@ -514,29 +550,35 @@ static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu,
 #endif
     const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
     flatmpc_real lo = FLATMPC_R(0.0), hi = INFINITY; /* y(lo) > eps_f once lo_known; y(hi) < eps_f */
-    int lo_known = 0;
+    int lo_known = 0, estimates = FLATMPC_ESTIMATE_QPS; /* QPs left that may stop early (solve_at) */
     for (sol->qp_solves = 0; sol->qp_solves < FLATMPC_MU_MAX_EVALS;) {
         flatmpc_real y = FLATMPC_R(0.0);
         const int first = sol->qp_solves == 0;
-        flatmpc_qp_status st = solve_at(ws, mu, eps_f, first ? resume : !legacy, &y);
+        flatmpc_qp_status st = solve_at(ws, mu, eps_f, first ? resume : !legacy, !legacy && estimates > 0, &y);
         sol->qp_solves += 1;
         sol->iterations += ws->qp.iterations;
         if (st == FLATMPC_QP_LOWRANK_FAILED) { /* again on a factor of H + mu L'L */
             legacy = 1;
-            st = solve_at(ws, mu, eps_f, 0, &y);
+            st = solve_at(ws, mu, eps_f, 0, 0, &y);
             sol->qp_solves += 1;
             sol->iterations += ws->qp.iterations;
         }
         if (st != FLATMPC_QP_OPTIMAL) return status_of_qp(st);
         sol->mu = mu;
-        if (mu == FLATMPC_R(0.0) && y <= eps_f) return FLATMPC_OPTIMAL;
-        if (mu > FLATMPC_R(0.0) && flatmpc_fabs(y - eps_f) <= ELLIPSOID_TOL * eps_f) return FLATMPC_OPTIMAL;
-        if (y > eps_f) {
-            lo = mu;
-            lo_known = 1;
-            if (mu >= mu_max) return FLATMPC_INFEASIBLE;
-        } else {
-            hi = mu;
+        /* only the optimum of a QP ends the search or moves the bracket; an estimate only
+         * places the next mu (its y may be off by several per cent) */
+        const int exact = ws->qp.pending < 0;
+        estimates -= !exact;
+        if (exact) {
+            if (mu == FLATMPC_R(0.0) && y <= eps_f) return FLATMPC_OPTIMAL;
+            if (mu > FLATMPC_R(0.0) && flatmpc_fabs(y - eps_f) <= ELLIPSOID_TOL * eps_f) return FLATMPC_OPTIMAL;
+            if (y > eps_f) {
+                lo = mu;
+                lo_known = 1;
+                if (mu >= mu_max) return FLATMPC_INFEASIBLE;
+            } else {
+                hi = mu;
+            }
         }
         flatmpc_real next = NAN;
 #ifdef FLATMPC_LOWRANK
@@ -549,6 +591,10 @@ static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu,
             return FLATMPC_OPTIMAL;
         }
         const int next_ok = (next > lo && next < hi) || (next == FLATMPC_R(0.0) && !lo_known);
+        if (!exact && !(moved == 0 && next_ok && next != mu)) {
+            estimates = 0; /* an estimate that cannot place the next mu: this mu again, exactly */
+            continue;
+        }
         if (!next_ok) next = isinf(hi) ? mu_max : FLATMPC_R(0.5) * (lo + hi);
         if (isinf(hi) && next > mu_max) next = mu_max;
         if (next == mu) return FLATMPC_OPTIMAL; /* bracket collapsed at a kink; verified later */
