@@ -210,6 +210,52 @@ def test_infeasibility_certificate_agrees_and_shortens_the_proof(
     assert steps["plain"] > 0 and steps["certificate"] < 0.8 * steps["plain"]
 
 
+def test_estimates_change_no_answer_and_shorten_the_hard_searches(
+    qp: CondensedQCQP, solver: CompiledSolver, reference: ExactReference, design: TubeDesign, tmp_path: Path
+) -> None:
+    """The first QPs of a search stop at violations below 1e-2 (estimates, flatmpc_solver.c) and
+    only place the next mu: on cold starts far out (ellipsoid active, or infeasible) the answers
+    with and without them (-DFLATMPC_NO_ESTIMATES) are the arbiter's, with fewer active-set steps."""
+    generate(qp, tmp_path, nominal=nominal_of(design, qp))
+    build(tmp_path, defines=("FLATMPC_NO_ESTIMATES",))
+    plain = CompiledSolver(tmp_path, qp)
+    rhs, eps_f = design.V_star.b, design.eps_f
+    steps = {"estimates": 0, "plain": 0}
+    rng = np.random.default_rng(31)
+    for x in rng.normal(size=(200, 6)) * rng.uniform(0.2, 1.5, size=(200, 1)):  # as the bench's
+        ref = reference.solve(x, rhs, eps_f)
+        sol, exact = solver.solve(x, rhs, eps_f, warm=False), plain.solve(x, rhs, eps_f, warm=False)
+        for answer in (sol, exact):
+            assert disagreement(answer, ref) is None, f"x~ = {x.tolist()}: {disagreement(answer, ref)}"
+        if plain.last_qp_solves > 2:  # a search on mu, where the estimates act
+            steps["estimates"] += sol.iterations
+            steps["plain"] += exact.iterations
+    assert steps["plain"] > 500 and steps["estimates"] < 0.85 * steps["plain"]  # measured: 666 vs 912
+
+
+def test_estimates_cannot_mislead_the_search(
+    qp: CondensedQCQP, reference: ExactReference, design: TubeDesign, tmp_path: Path
+) -> None:
+    """Estimates stopped at violations of 0.3 (their y off by tens of per cent) and never finished
+    near the answer (band 0.1 %): they must neither end the search nor move its bracket, so every
+    answer, random and just inside/outside the feasibility boundary, is still the arbiter's."""
+    generate(qp, tmp_path, nominal=nominal_of(design, qp))
+    build(tmp_path, defines=("FLATMPC_ESTIMATE_TOL=0.3", "FLATMPC_ESTIMATE_BAND=0.001"))
+    loose = CompiledSolver(tmp_path, qp)
+    rhs, eps_f = design.V_star.b, design.eps_f
+    rng = np.random.default_rng(32)
+    states = [*random_states(rng, 120) * 1.5]
+    for _ in range(4):
+        u = rng.normal(size=6)
+        u /= np.linalg.norm(u)
+        t = _gauge(qp, rhs, eps_f, u)
+        states += [(1.0 - 1e-4) * t * u, (1.0 + 1e-4) * t * u]
+    for x in states:
+        ref = reference.solve(x, rhs, eps_f)
+        sol = loose.solve(x, rhs, eps_f, warm=False)
+        assert disagreement(sol, ref) is None, f"x~ = {x.tolist()}: {disagreement(sol, ref)}"
+
+
 def _gauge(qp: CondensedQCQP, parameter: np.ndarray, eps_f: float, u: np.ndarray) -> float:
     """``max t`` such that ``t u`` is a feasible error (the QCQP has a point), by Clarabel."""
     import clarabel

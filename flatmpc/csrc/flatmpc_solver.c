@@ -280,7 +280,6 @@ static void use_offline_factor(flatmpc_qp *qp) { memcpy(qp->J, flatmpc_J0, sizeo
 #endif
 #else
 #define FLATMPC_ESTIMATE_TOL FLATMPC_QP_TOL
-#define FLATMPC_ESTIMATE_BAND FLATMPC_R(0.0)
 #define FLATMPC_ESTIMATE_QPS 0
 #endif
 
@@ -328,11 +327,15 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
         if (st != FLATMPC_QP_OPTIMAL) break;
         ellipsoid_terms(ws, qp->z);
         *y = flatmpc_dot(ws->Lz, ws->Lz, NX);
+#if FLATMPC_ESTIMATE_QPS > 0
         const int settled = flatmpc_fabs(*y - eps_f) > FLATMPC_ESTIMATE_BAND * eps_f &&
                             !(mu == FLATMPC_R(0.0) && *y <= eps_f) && mu < MU_MAX_FACTOR * FLATMPC_MU_SCALE;
         if (qp->pending < 0 || settled) break; /* optimal, or an estimate kept as one */
         tol = FLATMPC_QP_TOL; /* an estimate that may be the answer: finish it */
         st = flatmpc_qp_continue(qp, &A_ROWS, ws->b, max_iter - steps, cutoff, tol);
+#else
+        break;
+#endif
     }
     qp->iterations += steps;
     ws->spent += qp->iterations;
