@@ -104,7 +104,9 @@ def test_not_a_flight_log(tmp_path: Path) -> None:
 
 
 def test_log_of_a_killed_run_is_complete_and_parseable(tmp_path: Path) -> None:
-    """A writer process is SIGKILLed mid-flight: every row it wrote is there, the sidecar too."""
+    """A writer process is SIGKILLed mid-flight: every row it wrote is there, the sidecar too.
+    The child reports a row once the writer thread has flushed it (``wait_written``): ``write`` only
+    queues it, and a row reported on queueing could be killed before its flush (seen in CI)."""
     script = textwrap.dedent(f"""
         import time
         from test_flightlog import _record
@@ -113,6 +115,7 @@ def test_log_of_a_killed_run_is_complete_and_parseable(tmp_path: Path) -> None:
         k = 0
         while True:
             log.write(_record(k))
+            assert log.wait_written()
             print(k, flush=True)
             k += 1
             time.sleep(0.01)
