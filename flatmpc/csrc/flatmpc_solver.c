@@ -262,7 +262,7 @@ static void use_offline_factor(flatmpc_qp *qp) { memcpy(qp->J, flatmpc_J0, sizeo
  * FLATMPC_ESTIMATE_QPS QPs of a search stop once no violation exceeds FLATMPC_ESTIMATE_TOL (m, m/s,
  * m/s^2: unit rows) instead of walking the last facets of Z down to 1e-11 (violations from 1e-2
  * to 1e-6: a fifth of the active-set steps of the hardest cold starts). An estimate only places
- * the next mu: it neither ends the search nor moves the bracket (its y was off by up to 6 % at
+ * the next mu: it neither ends the search nor moves the bracket (its y was off by up to 6.5 % at
  * 2e-2), so a poor one costs QPs, never the answer. It is finished to the QP tolerance where it
  * may be the answer (y within FLATMPC_ESTIMATE_BAND of eps_f, or y <= eps_f at mu = 0) and at
  * mu_max. Callgrind on the bench's states (-march=native): cold-random p99 701 k -> 587 k
