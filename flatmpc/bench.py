@@ -99,24 +99,29 @@ def _is_wrong(sol: MpcSolution, ref: MpcSolution) -> bool:
 
 
 def _timed_passes(
-    solver: CompiledSolver, runs: Sequence[Array], rhs: Array, eps_f: float, warm: bool, repeats: int
-) -> tuple[list[MpcSolution], Array, Array]:
-    """Solve every run in order (``reset`` before each); per state the fastest of ``repeats``
-    passes, Python-side and C-side (the warm-start sequence is identical in every pass)."""
-    count = sum(len(run) for run in runs)
-    best, best_c = np.full(count, np.inf), np.full(count, np.inf)
-    sols: list[MpcSolution] = []
+    rows: Sequence[tuple[CompiledSolver, Sequence[Array], bool]], rhs: Array, eps_f: float, repeats: int
+) -> list[tuple[list[MpcSolution], Array, Array]]:
+    """For each row ``(solver, runs, warm)``: every run solved in order (``reset`` before each), per
+    state the fastest of ``repeats`` passes, Python-side and C-side (the warm-start sequence is the
+    same in every pass). The rows' passes alternate (each row once, then again), so that a change
+    of the machine's speed during the run reaches every row alike."""
+    out: list[tuple[list[MpcSolution], Array, Array]] = []
+    for _, runs, _ in rows:
+        count = sum(len(run) for run in runs)
+        out.append(([], np.full(count, np.inf), np.full(count, np.inf)))
     for _ in range(repeats):
-        sols, k = [], 0
-        for run in runs:
-            solver.reset()
-            for x in run:
-                sol = solver.solve(x, rhs, eps_f, warm=warm)
-                best[k] = min(best[k], sol.solve_us)
-                best_c[k] = min(best_c[k], solver.last_c_us)
-                sols.append(sol)
-                k += 1
-    return sols, best, best_c
+        for (solver, runs, warm), (sols, best, best_c) in zip(rows, out, strict=True):
+            sols.clear()
+            k = 0
+            for run in runs:
+                solver.reset()
+                for x in run:
+                    sol = solver.solve(x, rhs, eps_f, warm=warm)
+                    best[k] = min(best[k], sol.solve_us)
+                    best_c[k] = min(best_c[k], solver.last_c_us)
+                    sols.append(sol)
+                    k += 1
+    return out
 
 
 def _generated(
@@ -191,13 +196,15 @@ def run_benchmark(
                 True,
             ),
         ]
-        for name, solver, row_runs, row_refs, warm in generated:
-            sols, best, best_c = _timed_passes(solver, row_runs, rhs, eps_f, warm, repeats)
+        timed = _timed_passes(
+            [(solver, row_runs, warm) for _, solver, row_runs, _, warm in generated], rhs, eps_f, repeats
+        )
+        for (name, _, _, row_refs, _), (sols, best, best_c) in zip(generated, timed, strict=True):
             results[name] = _summary(list(best), sols, row_refs) | {
                 "c_median_us": float(np.median(best_c)),
                 "c_p99_us": float(np.percentile(best_c, 99)),
             }
-            log.info("bench: %s done", name)
+        log.info("bench: generated solvers done")
         results["codegen_cold_random"]["infeasible"] = sum(
             r.status is SolveStatus.INFEASIBLE for r in hard_refs
         )
