@@ -6,6 +6,7 @@ estimator's gate rejected the jump and then re-initialized the filter mid-flight
 
 from __future__ import annotations
 
+import math
 import select
 import time
 from typing import Any
@@ -65,3 +66,35 @@ def test_the_simulated_camera_sees_the_drone_now(starved: None) -> None:
         position, _ = rig.qtm._bodies[BODY]()  # what the next frame carries
         t_after = rig.mock.now()
     assert t_before > 0.1 and _between(position[2], t_before, t_after)
+
+
+class _Ticks(MockCrazyflie):
+    """The mock with its physics replaced by a record of the steps it is asked to take."""
+
+    def __init__(self) -> None:
+        super().__init__(FALLING)
+        self.steps: list[float] = []
+
+    def _tick(self, dt: float) -> None:
+        self.steps.append(dt)
+
+
+@pytest.mark.parametrize("below_cap", [-0.5, 0.0, 0.5, 15.0, 121.5])
+def test_catch_up_never_steps_backwards(monkeypatch: pytest.MonkeyPatch, below_cap: float) -> None:
+    """A starvation of ``cap - below_cap`` ticks (``cap``: the ticks the catch-up takes one by one):
+    every step forward, and the drone up to now (within a tick). Half a tick under the cap the last
+    tick passed the present, and the remainder used to be a step of -0.5 tick (at the cap, of the
+    rounding of the ticks' sum)."""
+    mock = _Ticks()
+    try:
+        dt = 1.0 / mock.rate_hz
+        ticks_due = math.ceil(crtp_server.MAX_CATCH_UP_S * mock.rate_hz) - below_cap
+        start = mock._next_tick
+        monkeypatch.setattr(crtp_server.time, "monotonic", lambda: start + ticks_due * dt)
+        mock._running = True  # as started, without the loop's thread
+        mock.catch_up()
+        mock._running = False
+        assert mock.steps and min(mock.steps) > 0.0
+        assert ticks_due * dt - 1e-9 <= sum(mock.steps) <= (ticks_due + 1) * dt
+    finally:
+        mock.close()

@@ -179,10 +179,10 @@ class CrtpServer:
 
     def catch_up(self) -> None:
         """Integrate the drone up to now: the ticks due (at most :data:`MAX_CATCH_UP_S` of them),
-        then what the OS starved this thread of beyond that in one step of at most as long (the
-        clock is kept). The loop calls it
-        after each wait; an observer calls it before it reads the state, so that what a camera
-        sees is where the drone is now, not where it was when this thread last ran."""
+        then what the OS starved this thread of beyond them in one step of at most as long (the
+        clock is kept). The loop calls it after each wait; an observer calls it before it reads
+        the state, so that what a camera sees is where the drone is now, not where it was when
+        this thread last ran."""
         dt = 1.0 / self.rate_hz
         with self._lock:
             if not self._running:  # not started, or closed (its socket with it)
@@ -193,8 +193,9 @@ class CrtpServer:
                     return
                 self._step(dt)
                 self._next_tick += dt
-            self._step(min(now - self._next_tick, MAX_CATCH_UP_S))
-            self._next_tick = now
+            if now > self._next_tick:  # the last tick may already reach past now: no step back
+                self._step(min(now - self._next_tick, MAX_CATCH_UP_S))
+                self._next_tick = now
 
     def _step(self, dt: float) -> None:
         self._tick(dt)
