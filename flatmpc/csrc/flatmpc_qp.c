@@ -254,8 +254,6 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
 /* h <- J2 d[q:n] = J2 J2' a (n,): minus the primal direction of the constraint in d */
 static void primal_direction(flatmpc_qp *qp) {
     flatmpc_real h[NZ] = {FLATMPC_R(0.0)}; /* local: no aliasing with J, kept in registers */
-#ifdef FLATMPC_LOWRANK
-#endif
     for (int j = qp->q; j < NZ; ++j) {
         const flatmpc_real *Jj = COL(qp->J, j);
         const flatmpc_real c = qp->d[j];
