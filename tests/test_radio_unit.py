@@ -10,6 +10,7 @@ hand from cflib 0.1.34 ``crazyflie/commander.py`` (``send_setpoint`` line 96: ``
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import threading
 import time
@@ -197,7 +198,8 @@ def test_stop_motors_sends_the_stop_once(streaming: Any) -> None:
 def test_each_send_schedules_the_next_one_period_later_and_notes_a_thrust(streaming: Any) -> None:
     link, _ = streaming
     link._send(Setpoint(0.0, 0.0, 0.0, 0))
-    assert link._next_due - link._send_times[-1] == pytest.approx(PERIOD, abs=1e-12)
+    sent = link._send_times[-1]  # a monotonic time of hours: (t + 0.01) - t rounds by ~ulp(t)
+    assert link._next_due - sent == pytest.approx(PERIOD, abs=4 * math.ulp(sent))
     assert link._flew is False  # a zero thrust is not flying
     link._send(Setpoint(0.0, 0.0, 0.0, 1))
     assert link._flew is True
