@@ -108,16 +108,12 @@ class CompiledSolver:
                 f"the compiled solver in {path} has a {c_bytes}-byte flatmpc_solution but this "
                 f"flatmpc expects {py_bytes} bytes; rebuild it with `flatmpc codegen`"
             )
+        # flatmpc_solve(ws, x_tilde, vstar_rhs, eps_f, warm, sol) is called with arguments that
+        # are all made here as ctypes objects of exactly its C types (fixed buffers, eps_f and
+        # warm as mutable scalars), so it needs no argtypes: their per-call conversion cost
+        # about 1 us of the 2 us a call took (bench, the fast path)
         dptr = ctypes.POINTER(real)
         lib.flatmpc_solve.restype = ctypes.c_int
-        lib.flatmpc_solve.argtypes = [
-            ctypes.c_void_p,
-            dptr,
-            dptr,
-            real,
-            ctypes.c_int,
-            ctypes.POINTER(self._Solution),
-        ]
         self.workspace_bytes = int(lib.flatmpc_workspace_bytes())
         self._workspace = (ctypes.c_double * ((self.workspace_bytes + 7) // 8))()
         self._solution = self._Solution()
@@ -126,6 +122,8 @@ class CompiledSolver:
         self._v = np.zeros(self.m_v, dtype=dtype)
         self._x_ptr = self._x.ctypes.data_as(dptr)  # fixed buffers: pointers made once
         self._v_ptr = self._v.ctypes.data_as(dptr)
+        self._eps = real()
+        self._modes = {mode: ctypes.c_int(mode.value) for mode in WarmStart}
         self._sol_ref = ctypes.byref(self._solution)
         self._lib = lib
         self._lock = _library_lock(path, self.kind)
@@ -161,15 +159,14 @@ class CompiledSolver:
         v = self._checked(vstar_rhs, self.m_v, "vstar_rhs")
         if not (np.isfinite(eps_f) and eps_f > 0.0):
             raise SolverInputError(f"eps_f must be a finite positive number, got {eps_f!r}")
-        mode = WarmStart.WARM_SHIFTED if warm else WarmStart.COLD
+        mode = self._modes[WarmStart.WARM_SHIFTED if warm else WarmStart.COLD]
         with self._lock:
             self._x[:] = x
             self._v[:] = v
+            self._eps.value = float(eps_f)
             sol = self._solution
             start = time.perf_counter()
-            self._lib.flatmpc_solve(
-                self._workspace, self._x_ptr, self._v_ptr, float(eps_f), mode, self._sol_ref
-            )
+            self._lib.flatmpc_solve(self._workspace, self._x_ptr, self._v_ptr, self._eps, mode, self._sol_ref)
             elapsed = 1e6 * (time.perf_counter() - start)
             return self._result(sol, elapsed)
 
