@@ -406,7 +406,8 @@ def _certificate_lines(qp: CondensedQCQP, nominal: tuple[ArrayLike, float] | Non
     and their number, none without ``nominal``."""
     if nominal is None:
         return [], 0
-    Cx, Cp, c0, cn, rn, ca = infeasibility_certificates(qp, nominal[0], float(nominal[1]))
+    rhs, eps_f = np.asarray(nominal[0], dtype=float), float(nominal[1])
+    Cx, Cp, c0, cn, rn, ca = infeasibility_certificates(qp, rhs, eps_f)
     if len(c0) == 0:
         return [], 0
     return [
@@ -419,6 +420,11 @@ def _certificate_lines(qp: CondensedQCQP, nominal: tuple[ArrayLike, float] | Non
         _c_array("flatmpc_real", "flatmpc_cert_c", cn),
         _c_array("flatmpc_real", "flatmpc_cert_r", rn),
         _c_array("flatmpc_real", "flatmpc_cert_a", ca),
+        "/* the pre-check's cache (flatmpc_workspace.cert_h) at the nominal vstar_rhs and eps_f, which\n"
+        " * flatmpc_init puts in the workspace: cert_0 + cert_p . vstar_rhs + cert_c sqrt(eps_f) */\n",
+        _c_array("flatmpc_real", "flatmpc_cert_rhs0", rhs),
+        f"static const flatmpc_real flatmpc_cert_eps0 = {eps_f!r};\n",
+        _c_array("flatmpc_real", "flatmpc_cert_h0", c0 + Cp @ rhs + cn * np.sqrt(eps_f)),
     ], len(c0)
 
 

@@ -80,27 +80,47 @@ static void lowrank_rank1(flatmpc_qp *qp, int j, flatmpc_real sign) {
     qp->sm_updates += 1;
 }
 
-/* S, M from scratch on the current active set */
-static void lowrank_full(flatmpc_qp *qp) {
-    memset(qp->S, 0, sizeof(qp->S));
-    memset(qp->M, 0, sizeof(qp->M));
-    for (int j = qp->q; j < NZ; ++j) {
-        const flatmpc_real *e = qp->E + j * NX, *Jj = COL(qp->J, j);
-        for (int a = 0; a < NX; ++a) {
-            for (int c = 0; c < NX; ++c) qp->S[a * NX + c] += e[a] * e[c];
-            flatmpc_real *Ma = qp->M + a * NZ;
-            for (int i = 0; i < NZ; ++i) Ma[i] += e[a] * Jj[i];
+/* S, M from scratch on the current active set (K not refreshed) */
+static void lowrank_sm(flatmpc_qp *qp) {
+    for (int a = 0; a < NX; ++a) { /* M[:, a] = sum_j E[j, a] J_j, summed in a local (registers) */
+        flatmpc_real m[NZ] = {FLATMPC_R(0.0)};
+        for (int j = qp->q; j < NZ; ++j) {
+            const flatmpc_real *Jj = COL(qp->J, j), e = qp->E[j * NX + a];
+            for (int i = 0; i < NZ; ++i) m[i] += e * Jj[i];
+        }
+        memcpy(qp->M + a * NZ, m, sizeof(m));
+        for (int c = a; c < NX; ++c) { /* S = E2' E2, symmetric */
+            flatmpc_real v = FLATMPC_R(0.0);
+            for (int j = qp->q; j < NZ; ++j) v += qp->E[j * NX + a] * qp->E[j * NX + c];
+            qp->S[a * NX + c] = v;
+            qp->S[c * NX + a] = v;
         }
     }
     qp->sm_updates = 0;
-    lowrank_refresh(qp);
 }
 
+/* S, M are recomputed after FLATMPC_LOWRANK_REFRESH rank-1 terms (the downdates lose digits as
+ * they accumulate), or when none has been computed since the last start */
+static int lowrank_sm_stale(const flatmpc_qp *qp) {
+    return qp->sm_updates < 0 || qp->sm_updates > FLATMPC_LOWRANK_REFRESH;
+}
+
+/* E <- J' L': row j of E is sum_i J[i, j] L[:, i], accumulated over the transposed L (six
+ * contiguous products per term, where six dot products per column of J took three times the
+ * instructions) */
 static void lowrank_ensure_e(flatmpc_qp *qp, const flatmpc_real *L) {
     qp->L = L;
     if (qp->e_valid) return;
-    for (int j = 0; j < NZ; ++j)
-        for (int k = 0; k < NX; ++k) qp->E[j * NX + k] = flatmpc_dot(COL(qp->J, j), L + k * NZ, NZ);
+    flatmpc_real Lt[NZ][NX];
+    for (int k = 0; k < NX; ++k)
+        for (int i = 0; i < NZ; ++i) Lt[i][k] = L[k * NZ + i];
+    for (int j = 0; j < NZ; ++j) {
+        const flatmpc_real *Jj = COL(qp->J, j);
+        flatmpc_real e[NX] = {FLATMPC_R(0.0)};
+        for (int i = 0; i < NZ; ++i)
+            for (int k = 0; k < NX; ++k) e[k] += Jj[i] * Lt[i][k];
+        memcpy(qp->E + j * NX, e, sizeof(e));
+    }
     qp->e_valid = 1;
 }
 #endif
@@ -598,10 +618,9 @@ void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu) {
     if (mu > FLATMPC_R(0.0)) lowrank_ensure_e(qp, L);
     qp->mu = mu;
     if (mu <= FLATMPC_R(0.0)) return;
-    /* S and M do not depend on mu: kept by rank-1 terms since the last full computation, redone
-     * after FLATMPC_LOWRANK_REFRESH of them (the downdates lose digits as they accumulate) */
-    if (qp->sm_updates < 0 || qp->sm_updates > FLATMPC_LOWRANK_REFRESH) lowrank_full(qp);
-    else lowrank_refresh(qp);
+    /* S and M do not depend on mu: kept by rank-1 terms since the last full computation */
+    if (lowrank_sm_stale(qp)) lowrank_sm(qp);
+    lowrank_refresh(qp);
 }
 
 void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatmpc_real *b, flatmpc_real *S,
@@ -613,16 +632,15 @@ void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatm
         const flatmpc_real *Ri = COL(qp->R, i);
         wb[i] = (b[qp->active[i]] - flatmpc_dot(Ri, wb, i)) / Ri[i];
     }
-    memset(S, 0, sizeof(flatmpc_real) * NX * NX);
     for (int k = 0; k < NX; ++k) c[k] = FLATMPC_R(0.0);
-    for (int j = 0; j < NZ; ++j) {
+    for (int j = 0; j < q; ++j) {
         const flatmpc_real *e = qp->E + j * NX;
-        if (j < q)
-            for (int k = 0; k < NX; ++k) c[k] += e[k] * wb[j];
-        else
-            for (int a = 0; a < NX; ++a)
-                for (int k = 0; k < NX; ++k) S[a * NX + k] += e[a] * e[k];
+        for (int k = 0; k < NX; ++k) c[k] += e[k] * wb[j];
     }
+    /* S = E2' E2 is the one the next set_mu uses (kept by rank-1 terms, or computed here with
+     * M, which set_mu then does not compute again) */
+    if (lowrank_sm_stale(qp)) lowrank_sm(qp);
+    memcpy(S, qp->S, sizeof(qp->S));
 }
 
 void flatmpc_qp_equality(flatmpc_qp *qp, const flatmpc_real *b) { equality_point(qp, b, 0); }

@@ -117,7 +117,18 @@
 
 static const flatmpc_rows A_ROWS = {flatmpc_A_start, flatmpc_A_col, flatmpc_A_val, flatmpc_A_group};
 
-void flatmpc_init(flatmpc_workspace *ws) { memset(ws, 0, sizeof(*ws)); }
+void flatmpc_init(flatmpc_workspace *ws) {
+    memset(ws, 0, sizeof(*ws));
+#ifdef FLATMPC_PRECHECK
+    /* the pre-check's cache at the nominal vstar_rhs and eps_f (flatmpc_data.h): a solve with
+     * them after an init does not compute it again (125 products of 27 terms; it is only a
+     * filter, every certificate it passes is evaluated again from the data) */
+    memcpy(ws->cert_h, flatmpc_cert_h0, sizeof(ws->cert_h));
+    memcpy(ws->cert_rhs, flatmpc_cert_rhs0, sizeof(ws->cert_rhs));
+    ws->cert_eps = flatmpc_cert_eps0;
+    ws->cert_valid = 1;
+#endif
+}
 
 /* Active-set steps the next QP may take within the budget, or 0 if the budget cannot pay for
  * another QP solve. */
@@ -487,22 +498,40 @@ static flatmpc_real secular_chol(const flatmpc_real S[NX][NX], const flatmpc_rea
  * and -1 is returned if y(mu_max) > eps_f (the search then goes to mu_max). */
 static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real *mu_next) {
     flatmpc_qp *qp = &ws->qp;
-    flatmpc_real S[NX][NX], c[NX], dy, mu = FLATMPC_R(0.0);
+    flatmpc_real S[NX][NX], c[NX], dy;
     flatmpc_qp_secular_terms(qp, flatmpc_L, ws->b, &S[0][0], c);
-    flatmpc_real lo = FLATMPC_R(0.0), hi = MU_MAX_FACTOR * FLATMPC_MU_SCALE; /* y(lo) > eps_f >= y(hi) */
-    if (secular_chol(S, c, FLATMPC_R(0.0), &dy) > eps_f) {
-        if (secular_chol(S, c, hi, &dy) > eps_f) return -1;
+    const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
+    /* Newton from the QP's own mu (after the first QP of a search usually near the root): there
+     * y(mu) > eps_f makes lo = mu (y(0) is larger still), else y(0) decides whether mu = 0 */
+    flatmpc_real mu = qp->mu < mu_max ? qp->mu : mu_max, y = secular_chol(S, c, mu, &dy);
+    flatmpc_real lo = FLATMPC_R(0.0), hi = mu_max; /* y(lo) > eps_f >= y(hi) once hi_known */
+    int hi_known = 0;
+    if (y <= eps_f && mu > FLATMPC_R(0.0)) {
+        hi = mu;
+        hi_known = 1;
+        flatmpc_real dy0, y0 = secular_chol(S, c, FLATMPC_R(0.0), &dy0);
+        if (y0 <= eps_f) mu = FLATMPC_R(0.0); /* inactive on this active set */
+        y = y0 > eps_f ? y : y0;
+    }
+    if (y > eps_f || mu > FLATMPC_R(0.0)) {
         for (int it = 0; it < SECULAR_MAX_ITER; ++it) {
-            const flatmpc_real y = secular_chol(S, c, mu, &dy);
             if (flatmpc_fabs(y - eps_f) <= SECULAR_TOL * eps_f) break;
             if (y > eps_f) lo = mu;
             else hi = mu;
             flatmpc_real next = mu - (FLATMPC_R(1.0) / flatmpc_sqrt(y) - FLATMPC_R(1.0) / flatmpc_sqrt(eps_f)) /
                                          (-FLATMPC_R(0.5) * dy / (y * flatmpc_sqrt(y)));
-            if (!(next > lo && next < hi)) next = FLATMPC_R(0.5) * (lo + hi);
+            if (!(next > lo && next < hi)) {
+                if (!hi_known) { /* the root lies at or below mu_max only if y(mu_max) <= eps_f */
+                    if (secular_chol(S, c, mu_max, &dy) > eps_f) return -1;
+                    hi_known = 1;
+                }
+                next = FLATMPC_R(0.5) * (lo + hi);
+            }
             if (flatmpc_fabs(next - mu) <= SECULAR_STEP_TOL * flatmpc_fabs(mu)) break;
             mu = next;
+            y = secular_chol(S, c, mu, &dy);
         }
+        if (!hi_known && y > eps_f && secular_chol(S, c, mu_max, &dy) > eps_f) return -1;
     }
     flatmpc_qp_set_mu(qp, flatmpc_L, mu);
     flatmpc_qp_equality(qp, ws->b);

@@ -134,7 +134,8 @@ typedef struct {
 #endif
 
 
-/* Prepare a workspace (clears the warm start). Not part of the solve path. */
+/* Prepare a workspace (clears the warm start; our core also fills the pre-check's cache for the
+ * nominal vstar_rhs and eps_f). Not part of the solve path. */
 void flatmpc_init(flatmpc_workspace *ws);
 
 /* Steps charged per QP solve beyond its active-set iterations (-DFLATMPC_QP_SOLVE_COST=...;
