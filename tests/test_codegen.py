@@ -325,6 +325,29 @@ def test_precheck_refuses_clearly_infeasible_states_before_any_qp(
         assert slow.status is SolveStatus.INFEASIBLE and slow.iterations > 0, f"x~ = {x.tolist()}"
 
 
+def test_precheck_cache_from_init_refuses_before_any_qp(
+    qp: CondensedQCQP, built: Path, reference: ExactReference, design: TubeDesign
+) -> None:
+    """flatmpc_init puts the pre-check's cache for the nominal vstar_rhs and eps_f in the
+    workspace (flatmpc_cert_h0): the first solve after each reset refuses a state at twice the
+    boundary with no active-set step (a cache that hid the certificates would need QPs), as does
+    a solve after the cache was computed for other data and again for the nominal."""
+    solver = CompiledSolver(built, qp)
+    p, eps_f = design.V_star.b, design.eps_f
+    rng = np.random.default_rng(9)
+    for _ in range(10):
+        u = rng.normal(size=6)
+        u /= np.linalg.norm(u)
+        x = 2.0 * _gauge(qp, p, eps_f, u) * u
+        assert reference.solve(x, p, eps_f).status is SolveStatus.INFEASIBLE
+        solver.reset()
+        first = solver.solve(x, p, eps_f, warm=False)
+        solver.solve(x, p, 0.5 * eps_f, warm=False)  # the cache for another eps_f, then back
+        again = solver.solve(x, p, eps_f, warm=False)
+        for sol in (first, again):
+            assert sol.status is SolveStatus.INFEASIBLE and sol.iterations == 0, f"x~ = {x.tolist()}"
+
+
 @pytest.mark.parametrize("mu_over_scale", [0.0, 1e-6, 1e-2, 1.0, 1e3, 1e8])
 def test_rank6_factor_is_a_factor_of_the_shifted_hessian(qp: CondensedQCQP, mu_over_scale: float) -> None:
     """J(mu) = J0 + F' diag(d(mu)) G (the factor of every QP at mu > 0) has J' (H + mu L'L) J = I,
