@@ -106,8 +106,8 @@ static int lowrank_sm_stale(const flatmpc_qp *qp) {
 }
 
 /* E <- J' L': row j of E is sum_i J[i, j] L[:, i], accumulated over the transposed L (six
- * contiguous products per term, where six dot products per column of J took three times the
- * instructions) */
+ * contiguous products per term; NX dot products per column of J took 1.5 times the
+ * instructions, 14.8 k against 9.9 k on the bench's states) */
 static void lowrank_ensure_e(flatmpc_qp *qp, const flatmpc_real *L) {
     qp->L = L;
     if (qp->e_valid) return;

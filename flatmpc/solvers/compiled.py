@@ -110,8 +110,8 @@ class CompiledSolver:
             )
         # flatmpc_solve(ws, x_tilde, vstar_rhs, eps_f, warm, sol) is called with arguments that
         # are all made here as ctypes objects of exactly its C types (fixed buffers, eps_f and
-        # warm as mutable scalars), so it needs no argtypes: their per-call conversion cost
-        # about 1 us of the 2 us a call took (bench, the fast path)
+        # warm as mutable scalars), so it needs no argtypes: their per-call conversion took
+        # about 1.2 of the 2.9 us a fast-path call took from Python
         dptr = ctypes.POINTER(real)
         lib.flatmpc_solve.restype = ctypes.c_int
         self.workspace_bytes = int(lib.flatmpc_workspace_bytes())
