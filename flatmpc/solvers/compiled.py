@@ -11,6 +11,7 @@ share one lock (their solves never overlap).
 from __future__ import annotations
 
 import ctypes
+import math
 import threading
 import time
 from pathlib import Path
@@ -125,6 +126,8 @@ class CompiledSolver:
         self._eps = real()
         self._modes = {mode: ctypes.c_int(mode.value) for mode in WarmStart}
         self._sol_ref = ctypes.byref(self._solution)
+        self._z_view = np.ctypeslib.as_array(self._solution.z)  # views of the solution struct
+        self._plan_view = np.ctypeslib.as_array(self._solution.plan)
         self._lib = lib
         self._lock = _library_lock(path, self.kind)
         self.last_mu = float("nan")
@@ -157,7 +160,7 @@ class CompiledSolver:
         """
         x = self._checked(x_tilde, NX, "x_tilde")
         v = self._checked(vstar_rhs, self.m_v, "vstar_rhs")
-        if not (np.isfinite(eps_f) and eps_f > 0.0):
+        if not (math.isfinite(eps_f) and eps_f > 0.0):
             raise SolverInputError(f"eps_f must be a finite positive number, got {eps_f!r}")
         mode = self._modes[WarmStart.WARM_SHIFTED if warm else WarmStart.COLD]
         with self._lock:
@@ -175,8 +178,8 @@ class CompiledSolver:
         self.last_mu, self.last_qp_solves, self.last_c_us = float(sol.mu), int(sol.qp_solves), sol.c_time_us
         N = self.horizon
         if status.ok:
-            z = np.ctypeslib.as_array(sol.z).astype(float)
-            plan = np.ctypeslib.as_array(sol.plan).reshape(N + 1, NX).astype(float)
+            z = self._z_view.astype(float)
+            plan = self._plan_view.reshape(N + 1, NX).astype(float)
         else:
             z = np.full(self.n, np.nan)
             plan = np.full((N + 1, NX), np.nan)
@@ -196,6 +199,6 @@ class CompiledSolver:
     @staticmethod
     def _checked(values: ArrayLike, length: int, name: str) -> Array:
         arr = np.asarray(values, dtype=float).ravel()
-        if arr.shape != (length,) or not np.all(np.isfinite(arr)):
+        if arr.shape != (length,) or not np.isfinite(arr).all():
             raise SolverInputError(f"{name} must be {length} finite numbers, got shape {np.shape(values)}")
         return arr
