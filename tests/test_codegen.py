@@ -305,6 +305,21 @@ def test_precheck_never_refuses_a_feasible_state(
             )
 
 
+def _twice_the_boundary(
+    qp: CondensedQCQP, reference: ExactReference, p: np.ndarray, eps_f: float, seed: int, count: int = 10
+) -> list[np.ndarray]:
+    """``count`` errors at twice the feasibility boundary on random rays, each INFEASIBLE for the arbiter."""
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(count):
+        u = rng.normal(size=6)
+        u /= np.linalg.norm(u)
+        x = 2.0 * _gauge(qp, p, eps_f, u) * u
+        assert reference.solve(x, p, eps_f).status is SolveStatus.INFEASIBLE
+        states.append(x)
+    return states
+
+
 def test_precheck_refuses_clearly_infeasible_states_before_any_qp(
     qp: CondensedQCQP, solver: CompiledSolver, reference: ExactReference, design: TubeDesign, tmp_path: Path
 ) -> None:
@@ -314,12 +329,7 @@ def test_precheck_refuses_clearly_infeasible_states_before_any_qp(
     build(tmp_path, defines=("FLATMPC_NO_PRECHECK",))
     plain = CompiledSolver(tmp_path, qp)
     p, eps_f = design.V_star.b, design.eps_f
-    rng = np.random.default_rng(8)
-    for _ in range(10):
-        u = rng.normal(size=6)
-        u /= np.linalg.norm(u)
-        x = 2.0 * _gauge(qp, p, eps_f, u) * u
-        assert reference.solve(x, p, eps_f).status is SolveStatus.INFEASIBLE
+    for x in _twice_the_boundary(qp, reference, p, eps_f, seed=8):
         fast, slow = solver.solve(x, p, eps_f, warm=False), plain.solve(x, p, eps_f, warm=False)
         assert fast.status is SolveStatus.INFEASIBLE and fast.iterations == 0, f"x~ = {x.tolist()}"
         assert slow.status is SolveStatus.INFEASIBLE and slow.iterations > 0, f"x~ = {x.tolist()}"
@@ -334,12 +344,7 @@ def test_precheck_cache_from_init_refuses_before_any_qp(
     a solve after the cache was computed for other data and again for the nominal."""
     solver = CompiledSolver(built, qp)
     p, eps_f = design.V_star.b, design.eps_f
-    rng = np.random.default_rng(9)
-    for _ in range(10):
-        u = rng.normal(size=6)
-        u /= np.linalg.norm(u)
-        x = 2.0 * _gauge(qp, p, eps_f, u) * u
-        assert reference.solve(x, p, eps_f).status is SolveStatus.INFEASIBLE
+    for x in _twice_the_boundary(qp, reference, p, eps_f, seed=9):
         solver.reset()
         first = solver.solve(x, p, eps_f, warm=False)
         solver.solve(x, p, 0.5 * eps_f, warm=False)  # the cache for another eps_f, then back
