@@ -7,7 +7,7 @@ DESIGN ?= codegen/build/design.json
 BUILD  := codegen/build
 
 .DEFAULT_GOAL := help
-.PHONY: help install test lint codegen embedded bench sim fly figures notebooks montecarlo mutation clean
+.PHONY: help install test lint codegen embedded bench instructions sim fly figures notebooks montecarlo mutation clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -33,8 +33,8 @@ test: $(STAMP) codegen ## run the whole test suite (what CI runs): computing tes
 	$(PY) -m pytest -q -m 'realtime and not hardware'
 
 lint: $(STAMP) ## ruff and mypy
-	$(VENV)/bin/ruff check flatmpc firmware_bridge tests notebooks
-	$(VENV)/bin/ruff format --check flatmpc firmware_bridge tests notebooks
+	$(VENV)/bin/ruff check flatmpc firmware_bridge tests notebooks codegen/tests
+	$(VENV)/bin/ruff format --check flatmpc firmware_bridge tests notebooks codegen/tests
 	$(VENV)/bin/mypy
 
 bench: $(STAMP) codegen ## benchmarks side by side: solvers (ratios), synthesis, one episode, the bridge
@@ -72,6 +72,9 @@ montecarlo: $(STAMP) codegen ## 4 x 1000 episodes on the paper's plant, then on 
 
 notebooks: $(STAMP) codegen ## execute the notebooks into build/notebooks
 	$(PY) -m flatmpc.notebooks
+
+instructions: $(STAMP) ## instructions per solve of our C solver on the bench's states (callgrind; independent of the machine's speed)
+	$(PY) codegen/tests/instructions.py
 
 mutation: $(STAMP) ## mutation testing of the safety, control and simulation paths into build/mutation.json (not in CI)
 	$(PY) -m flatmpc codegen --out $(BUILD)

@@ -67,6 +67,22 @@ def closed_loop_states(
     return runs
 
 
+def bench_states(
+    design: TubeDesign,
+    reference: ClarabelSolver,
+    trajectories: int,
+    steps: int,
+    seed: int,
+    random_states: int,
+) -> tuple[list[Array], Array]:
+    """The bench's states: ``trajectories`` closed-loop runs of ``steps`` states
+    (:func:`closed_loop_states`) and ``random_states`` random errors (about a third infeasible)."""
+    runs = closed_loop_states(design, reference, trajectories, steps, seed)
+    rng = np.random.default_rng(seed + 1)
+    hard = rng.normal(size=(random_states, 6)) * rng.uniform(0.2, 1.5, size=(random_states, 1))
+    return runs, hard
+
+
 def _summary(
     times: Sequence[float], sols: Sequence[MpcSolution], refs: Sequence[MpcSolution]
 ) -> dict[str, Any]:
@@ -134,6 +150,12 @@ def _generated(
     return CompiledSolver(library, qp)
 
 
+def build_ours(design: TubeDesign, qp: CondensedQCQP, out: Path) -> None:
+    """Our generated solver for ``design`` in ``out``, built as the bench builds it (-march=native)."""
+    codegen.generate(qp, out, nominal=codegen.nominal_of(design, qp))
+    codegen.build(out, native=True)
+
+
 def run_benchmark(
     design: TubeDesign,
     library: str | Path | None = None,
@@ -165,17 +187,14 @@ def run_benchmark(
     qp = build_condensed(design)
     clarabel_solver = ClarabelSolver(qp)
     arbiter = ExactReference(qp)
-    runs = closed_loop_states(design, clarabel_solver, trajectories, steps, seed)
+    runs, hard = bench_states(design, clarabel_solver, trajectories, steps, seed, random_states)
     states = np.concatenate(runs)
     rhs, eps_f = design.V_star.b, design.eps_f
     refs = [arbiter.solve(x, rhs, eps_f) for x in states]
-    rng = np.random.default_rng(seed + 1)
-    hard = rng.normal(size=(random_states, 6)) * rng.uniform(0.2, 1.5, size=(random_states, 1))
     hard_refs = [arbiter.solve(x, rhs, eps_f) for x in hard]
 
     def ours(out: Path) -> None:
-        codegen.generate(qp, out, nominal=codegen.nominal_of(design, qp))
-        codegen.build(out, native=True)
+        build_ours(design, qp, out)
 
     def casadis(out: Path) -> None:
         casadi_codegen.generate(design, qp, out)
