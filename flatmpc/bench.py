@@ -20,6 +20,7 @@ import logging
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -193,16 +194,13 @@ def run_benchmark(
     refs = [arbiter.solve(x, rhs, eps_f) for x in states]
     hard_refs = [arbiter.solve(x, rhs, eps_f) for x in hard]
 
-    def ours(out: Path) -> None:
-        build_ours(design, qp, out)
-
     def casadis(out: Path) -> None:
         casadi_codegen.generate(design, qp, out)
         casadi_codegen.build(out, native=True)
 
     results: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        compiled = _generated("flatmpc", library, ours, qp, Path(tmp))
+        compiled = _generated("flatmpc", library, partial(build_ours, design, qp), qp, Path(tmp))
         generated = [
             ("codegen_warm", compiled, runs, refs, True),
             ("codegen_cold", compiled, runs, refs, False),

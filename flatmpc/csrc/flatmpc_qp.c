@@ -109,7 +109,6 @@ static int lowrank_sm_stale(const flatmpc_qp *qp) {
  * contiguous products per term; NX dot products per column of J took 1.5 times the
  * instructions, 14.8 k against 9.9 k on the bench's states) */
 static void lowrank_ensure_e(flatmpc_qp *qp, const flatmpc_real *L) {
-    qp->L = L;
     if (qp->e_valid) return;
     flatmpc_real Lt[NZ][NX];
     for (int k = 0; k < NX; ++k)

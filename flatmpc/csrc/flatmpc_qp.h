@@ -82,7 +82,6 @@ typedef struct {
     int e_valid;                        /* E below belongs to the current J                 */
     int k_stale;                        /* K below lags S (refreshed at its next use)       */
     int sm_updates;                     /* rank-1 terms in S, M since computed; -1: none yet */
-    const flatmpc_real *L;              /* (6, n) row-major                                 */
     flatmpc_real E[FLATMPC_NZ * FLATMPC_NX]; /* (n, 6) row-major: J' L'                      */
     flatmpc_real S[FLATMPC_NX * FLATMPC_NX]; /* E2' E2 (6, 6)                                 */
     flatmpc_real M[FLATMPC_NX * FLATMPC_NZ]; /* J2 E2 (n, 6) by columns (column k at k n)     */

@@ -509,9 +509,8 @@ static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real 
     if (y <= eps_f && mu > FLATMPC_R(0.0)) {
         hi = mu;
         hi_known = 1;
-        flatmpc_real dy0, y0 = secular_chol(S, c, FLATMPC_R(0.0), &dy0);
-        if (y0 <= eps_f) mu = FLATMPC_R(0.0); /* inactive on this active set */
-        y = y0 > eps_f ? y : y0;
+        flatmpc_real dy0;
+        if (secular_chol(S, c, FLATMPC_R(0.0), &dy0) <= eps_f) mu = FLATMPC_R(0.0); /* inactive here */
     }
     if (y > eps_f || mu > FLATMPC_R(0.0)) {
         for (int it = 0; it < SECULAR_MAX_ITER; ++it) {
