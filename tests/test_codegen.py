@@ -19,12 +19,14 @@ import pytest
 from flatmpc.bench import run_benchmark
 from flatmpc.codegen import (
     STATIC_LIB,
+    RowGroups,
     build,
     generate,
     infeasibility_certificates,
     mu_factor,
     nominal_of,
     objective_bound_data,
+    z_polygons,
     z_rows_reduced,
 )
 from flatmpc.errors import SolverUnavailableError
@@ -383,6 +385,50 @@ def test_z_rows_reduce_to_the_initial_state(qp: CondensedQCQP) -> None:
         assert z @ qp.H @ z == pytest.approx(y @ y, rel=1e-10)
         unit = qp.A[: qp.m_z] / np.linalg.norm(qp.A[: qp.m_z], axis=1, keepdims=True)
         np.testing.assert_allclose(G @ y, unit @ z, atol=1e-12)
+
+
+def test_z_polygons_are_the_polygons_of_z(qp: CondensedQCQP, design: TubeDesign) -> None:
+    """The cold guess's polygons, mapped back to x*_0, have the vertices of Z's factors (from their
+    hull, not from the rows): -Z_axis, as the Z rows read x*_0 in x~ - Z; each vertex lies on its
+    edge and the next, the edges go round counter-clockwise."""
+    polygons = z_polygons(qp, RowGroups.of(qp))
+    assert polygons is not None
+    CT, cols, order, edges = polygons
+    CinvT = np.linalg.inv(CT)
+    assert sorted(order) == list(range(qp.m_z))
+    start = 0
+    for axis, Z_axis in enumerate(design.Z_axes):
+        m = Z_axis.A.shape[0]
+        e = edges[start : start + m]
+        n, h, q = e[:, :2], e[:, 2], e[:, 3:]
+        np.testing.assert_allclose(np.sum(n * q, axis=1), h, atol=1e-12)
+        np.testing.assert_allclose(np.sum(np.roll(n, -1, axis=0) * q, axis=1), np.roll(h, -1), atol=1e-12)
+        assert np.all(np.diff(np.unwrap(np.arctan2(n[:, 1], n[:, 0]))) > 0.0)
+        y = np.zeros((m, 6))
+        y[:, cols[axis]] = q
+        x = y @ CinvT.T
+        np.testing.assert_array_equal(np.delete(x, [2 * axis, 2 * axis + 1], axis=1), 0.0)
+        back = x[:, 2 * axis : 2 * axis + 2]
+        vertices = -Z_axis.vertices
+        assert len(vertices) == m
+        gaps = np.linalg.norm(back[:, None, :] - vertices[None, :, :], axis=2)
+        assert np.max(np.min(gaps, axis=1)) <= 1e-9 and np.max(np.min(gaps, axis=0)) <= 1e-9
+        start += m
+
+
+def test_z_polygons_refuse_rows_that_are_not_edges(qp: CondensedQCQP) -> None:
+    """A Z row that is no edge of its polygon (a copy of one moved outwards) leaves no polygon
+    to walk: no cold guess, rather than a wrong one."""
+    row = qp.A[:1]
+    loose = dataclasses.replace(
+        qp,
+        A=np.vstack([row, qp.A]),
+        b0=np.concatenate([qp.b0[:1] + 0.01, qp.b0]),
+        Bp=np.vstack([qp.Bp[:1], qp.Bp]),
+        m_z=qp.m_z + 1,
+    )
+    assert z_polygons(qp, RowGroups.of(qp)) is not None
+    assert z_polygons(loose, RowGroups.of(loose)) is None
 
 
 def test_cold_start_with_only_z_rows_active_takes_no_step(

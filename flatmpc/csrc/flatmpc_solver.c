@@ -39,8 +39,8 @@
  * the offline mu = 0 factor and moved exactly to its mu as above, with no QP iteration and no
  * factorisation; if that point passes the KKT test it is the answer, otherwise the search
  * resumes from it at mu = 0. A cold start begins on the active set of the Z rows alone
- * (z_guess: the QP reduced to x*_0, 6 dimensions), which spares the full QP the walk along the
- * many facets of Z. Whatever path is taken, verify() checks the returned point
+ * (z_guess: the QP reduced to x*_0, one nearest point of a polygon per axis), which spares the
+ * full QP the walk along the many facets of Z. Whatever path is taken, verify() checks the returned point
  * against the problem data before it is reported optimal.
  */
 #include "flatmpc_backend.h"
@@ -68,7 +68,6 @@
  * (make embedded, float, -O3) a step costs about 19 k instructions and a QP solve beyond them
  * about 420 k, and with 24 no solve of the embedded report spent more than 20 k instructions
  * per charged step. */
-#define Z_GUESS_MAX_STEPS 60 /* add/drop steps of the 6-dimensional guess (z_guess)         */
 #define SECULAR_MAX_ITER 100 /* Newton steps of the 6-dimensional secular eq.              */
 #define JACOBI_SWEEPS 30     /* sweeps of the 6 x 6 eigen-decomposition                    */
 /* Tolerances per precision (eps = 2.2e-16 double, 1.2e-7 float).
@@ -86,7 +85,6 @@
  *   digit or two, so 1e-4 (0.1 mm) against 1e-8 in double. */
 #ifdef FLATMPC_SINGLE
 #define Z_GUESS_TOL FLATMPC_R(1e-6)
-#define Z_GUESS_DEPENDENT_TOL FLATMPC_R(1e-7)
 #define MU_MAX_FACTOR FLATMPC_R(1e5)
 #define ELLIPSOID_TOL FLATMPC_R(1e-5)
 #define SECULAR_TOL FLATMPC_R(1e-6)
@@ -100,7 +98,6 @@
 #endif
 #else
 #define Z_GUESS_TOL FLATMPC_R(1e-11)
-#define Z_GUESS_DEPENDENT_TOL FLATMPC_R(1e-12)
 #define MU_MAX_FACTOR FLATMPC_R(1e8)
 #define ELLIPSOID_TOL FLATMPC_R(1e-11)
 #define SECULAR_TOL FLATMPC_R(1e-14)
@@ -113,6 +110,10 @@
 #ifndef FLATMPC_CHECK_DUAL_TOL
 #define FLATMPC_CHECK_DUAL_TOL 1e-8
 #endif
+#endif
+
+#if !defined(FLATMPC_NO_COLD_GUESS) && FLATMPC_Z_POLYGONS
+#define COLD_GUESS /* the cold-start guess, z_guess (left out on a flash-limited target) */
 #endif
 
 static const flatmpc_rows A_ROWS = {flatmpc_A_start, flatmpc_A_col, flatmpc_A_val, flatmpc_A_group};
@@ -705,119 +706,39 @@ static void origin_solution(flatmpc_workspace *ws, flatmpc_solution *sol) {
     sol->status = FLATMPC_OPTIMAL; /* memset by flatmpc_solve: z, plan, objective, mu are 0 */
 }
 
-#ifndef FLATMPC_NO_COLD_GUESS /* the cold-start guess (left out on a flash-limited target) */
-/* y <- K^{-1} c for the Gram matrix K = Gw' Gw (q, q) of the reduced Z rows active[0:q]
- * (flatmpc_Z_g); Gw has full column rank (rows are added only when independent). */
-static void gram_solve(const int *active, int q, const flatmpc_real *c, flatmpc_real *y) {
-    flatmpc_real K[NX][NX];
-    for (int i = 0; i < q; ++i) {
-        for (int j = 0; j <= i; ++j) {
-            flatmpc_real s = flatmpc_dot(flatmpc_Z_g + active[i] * NX, flatmpc_Z_g + active[j] * NX, NX);
-            for (int k = 0; k < j; ++k) s -= K[i][k] * K[j][k];
-            K[i][j] = i == j ? flatmpc_sqrt(flatmpc_max(s, FLATMPC_R(0.0))) : s / K[j][j];
-        }
-    }
-    for (int i = 0; i < q; ++i) { /* K = C C': forward, then backward substitution */
-        flatmpc_real s = c[i];
-        for (int k = 0; k < i; ++k) s -= K[i][k] * y[k];
-        y[i] = s / K[i][i];
-    }
-    for (int i = q - 1; i >= 0; --i) {
-        flatmpc_real s = y[i];
-        for (int k = i + 1; k < q; ++k) s -= K[k][i] * y[k];
-        y[i] = s / K[i][i];
-    }
-}
-
-/* The Z row of row group g (outside active[0:q]) with the largest violation g_i' y - b_i =
- * a_i' x - b_i (x = C^{-T} y) as a distance in y, or -1 if none exceeds Z_GUESS_TOL; *slack <- its
- * violation. Reads the unit rows of the group (flatmpc_rows layout, as origin_is_optimal). */
-static int z_most_violated(const flatmpc_real *b, const flatmpc_real *y, const int *active, int q, int g,
-                           flatmpc_real *slack) {
-    flatmpc_real x[NZ] = {FLATMPC_R(0.0)}; /* x*_0, padded: the group may hold later columns */
-    for (int i = 0; i < NX; ++i) x[i] = flatmpc_dot(flatmpc_Z_CinvT + i * NX, y, NX);
-    int p = -1;
-    flatmpc_real worst = Z_GUESS_TOL;
-    const int r0 = flatmpc_A_start[g], rows = flatmpc_A_start[g + 1] - r0;
-    const int *col = flatmpc_A_col + g * FLATMPC_ROW_NNZ;
-    const flatmpc_real *val = flatmpc_A_val + FLATMPC_ROW_NNZ * r0;
-    flatmpc_real xg[FLATMPC_ROW_NNZ];
-    for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) xg[k] = x[col[k]];
-    for (int r = 0; r < rows && r0 + r < FLATMPC_Z_ROWS; ++r) {
-        flatmpc_real s = -b[r0 + r];
-        for (int k = 0; k < FLATMPC_ROW_NNZ; ++k) s += val[k * rows + r] * xg[k];
-        if (s * flatmpc_Z_ginv[r0 + r] <= worst) continue;
-        int in_active = 0;
-        for (int k = 0; k < q; ++k) in_active |= active[k] == r0 + r;
-        if (in_active) continue;
-        worst = s * flatmpc_Z_ginv[r0 + r];
-        *slack = s;
-        p = r0 + r;
-    }
-    return p;
-}
-
+#ifdef COLD_GUESS
 /* The active-set guess of a cold start. With the Z rows alone (eq. 23b) the QP reduces to
- * x*_0: min 0.5 x' P0 x s.t. a_i' x <= b_i, and in y = C' x (P0 = C C') to the projection of
- * 0 onto {g_i' y <= b_i} (flatmpc_data.h). The dual active-set method in these 6 dimensions
- * (Gram matrix refactored at each step, q <= 6) finds its active set for a few hundred flops
- * per step, where the full QP walks the same facets of Z on its (n, n) factor. Z is a product
- * of one polygon per axis and P0 is block diagonal in the same axes (the cost of eq. 22 is the
- * same per axis; codegen.z_rows_reduced), so the projection splits into one per row group: the
- * groups are visited in turn, each step reading the rows of one axis only (were the axes
- * coupled, the guess would only be poorer: the full QP starts from it). Writes the
- * active rows into active and returns their number: only a start, the full QP decides. */
-static int z_guess(const flatmpc_real *b, int *active) {
-    flatmpc_real y[NX] = {FLATMPC_R(0.0)}, u[NX], r[NX], c[NX], dz[NX];
-    /* active[base:q]: the rows of group g. With the groups' rows orthogonal in y (disjoint
-     * supports, FLATMPC_Z_GROUPS_SPLIT) the rows of the groups before are final and take no
-     * part in the steps (their entries of K^{-1} Gw' g_p are exactly 0): 2 x 2 systems, not 6 x 6 */
-    int q = 0, g = 0, base = 0;
-    for (int step = 0; step < Z_GUESS_MAX_STEPS;) {
-        flatmpc_real slack;
-        int *act = active + base, n = q - base;
-        const int p = z_most_violated(b, y, act, n, g, &slack);
-        if (p < 0 && flatmpc_A_start[++g] < FLATMPC_Z_ROWS) {
-            base = FLATMPC_Z_GROUPS_SPLIT ? q : 0;
-            continue;
+ * x*_0: min 0.5 x' P0 x s.t. a_i' x <= b_i, and in y = C' x (P0 = C C') to the projection of 0
+ * onto {g_i' y <= b_i}. Z is a product of one polygon per axis and P0 is block diagonal in the
+ * same axes (the cost of eq. 22 is the same per axis), so this is one projection per row group
+ * onto the polygon C' x~ + Q of its two coordinates of y (codegen.z_polygons): the nearest point
+ * of Q to p = -C' x~ lies on an edge that p sees (n . p > h), inside it (its row active) or at
+ * one of its ends (both rows of that vertex). One pass over the edges, a few flops each, where
+ * the full QP would walk the same facets of Z on its (n, n) factor. Writes the active rows into
+ * active and returns their number: only a start, the full QP decides. */
+static int z_guess(const flatmpc_real *x_tilde, int *active) {
+    flatmpc_real t[NX];
+    for (int i = 0; i < NX; ++i) t[i] = flatmpc_dot(flatmpc_Z_CT + i * NX, x_tilde, NX);
+    int q = 0;
+    for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
+        const int r0 = flatmpc_A_start[g], m = flatmpc_A_start[g + 1] - r0;
+        const flatmpc_real px = -t[flatmpc_Z_ycol[2 * g]], py = -t[flatmpc_Z_ycol[2 * g + 1]];
+        const flatmpc_real *edge = flatmpc_Z_edge + 5 * r0; /* n_x, n_y, h, q_x, q_y, edge by edge */
+        flatmpc_real best = INFINITY;
+        int row = -1, end = 0;
+        for (int j = 0; j < m; ++j) {
+            const flatmpc_real *e = edge + 5 * j, *a = edge + 5 * (j == 0 ? m - 1 : j - 1) + 3;
+            if (e[0] * px + e[1] * py - e[2] <= Z_GUESS_TOL) continue; /* p on Q's side of edge j */
+            const flatmpc_real dx = e[3] - a[0], dy = e[4] - a[1];
+            flatmpc_real s = ((px - a[0]) * dx + (py - a[1]) * dy) / (dx * dx + dy * dy);
+            const int at = s <= FLATMPC_R(0.0) ? -1 : s >= FLATMPC_R(1.0) ? 1 : 0;
+            s = flatmpc_max(FLATMPC_R(0.0), s < FLATMPC_R(1.0) ? s : FLATMPC_R(1.0));
+            const flatmpc_real ex = px - a[0] - s * dx, ey = py - a[1] - s * dy, d2 = ex * ex + ey * ey;
+            if (d2 < best) best = d2, row = j, end = at;
         }
-        if (p < 0) return q;
-        const flatmpc_real *gp = flatmpc_Z_g + p * NX;
-        flatmpc_real up = FLATMPC_R(0.0);
-        for (; step < Z_GUESS_MAX_STEPS; ++step) {
-            /* r = K^{-1} Gw' g_p (dual direction), dz = Gw r - g_p (primal, orthogonal to Gw) */
-            for (int k = 0; k < n; ++k) c[k] = flatmpc_dot(flatmpc_Z_g + act[k] * NX, gp, NX);
-            gram_solve(act, n, c, r);
-            for (int i = 0; i < NX; ++i) {
-                dz[i] = -gp[i];
-                for (int k = 0; k < n; ++k) dz[i] += r[k] * flatmpc_Z_g[act[k] * NX + i];
-            }
-            const flatmpc_real tail = flatmpc_dot(dz, dz, NX);
-            const int has_primal = tail > Z_GUESS_DEPENDENT_TOL * flatmpc_dot(gp, gp, NX);
-            const flatmpc_real t_full = has_primal ? slack / tail : INFINITY;
-            flatmpc_real t_part = INFINITY;
-            int blocking = -1;
-            for (int k = 0; k < n; ++k)
-                if (r[k] > FLATMPC_R(0.0) && u[k] / r[k] < t_part) t_part = u[k] / r[k], blocking = k;
-            if (blocking < 0 && !has_primal) return q;
-            const flatmpc_real t = t_full < t_part ? t_full : t_part;
-            for (int k = 0; k < n; ++k) u[k] -= t * r[k];
-            up += t;
-            if (has_primal) {
-                for (int i = 0; i < NX; ++i) y[i] += t * dz[i];
-                slack -= t * tail;
-            }
-            if (t_full <= t_part) {
-                act[n] = p;
-                u[n++] = up;
-                q = base + n;
-                ++step;
-                break;
-            }
-            act[blocking] = act[n - 1];
-            u[blocking] = u[--n];
-            q = base + n;
-        }
+        if (row < 0) continue; /* p in Q: no row of this group is active */
+        active[q++] = flatmpc_Z_order[r0 + row];
+        if (end != 0) active[q++] = flatmpc_Z_order[r0 + (row + end + m) % m]; /* the vertex's other edge */
     }
     return q;
 }
@@ -855,18 +776,18 @@ void flatmpc_solve_checked(flatmpc_workspace *ws, const flatmpc_real *x_tilde,
      * which starts on the free mu = 0 factor, was faster at the tail. */
     const int use_warm = warm && ws->has_warm && ws->warm_mu == FLATMPC_R(0.0);
     ws->spent = use_warm ? FLATMPC_QP_SOLVE_COST : 0; /* the prediction costs about one QP */
-#ifndef FLATMPC_NO_COLD_GUESS
+#ifdef COLD_GUESS
     /* the Z rows of a warm start, too, come from the guess at this x~ (the shifted Z rows of the
      * last step were worse: the full QP walked Z's facets from them, e.g. 33 steps where the
      * guess needs none); the warm start adds the shifted V* (and state-box) rows */
-    ws->n_search_active = z_guess(ws->b, ws->search_active);
+    ws->n_search_active = z_guess(x_tilde, ws->search_active);
 #else
     ws->n_search_active = 0; /* cold: the full QP walks Z's facets from the empty set */
 #endif
     for (int k = 0; use_warm && k < ws->n_warm_active; ++k) {
         const int row = warm == FLATMPC_WARM_SHIFTED ? flatmpc_shift[ws->warm_active[k]]
                                                      : ws->warm_active[k];
-#ifndef FLATMPC_NO_COLD_GUESS
+#ifdef COLD_GUESS
         if (row >= FLATMPC_Z_ROWS) ws->search_active[ws->n_search_active++] = row;
 #else
         if (row >= 0) ws->search_active[ws->n_search_active++] = row;
