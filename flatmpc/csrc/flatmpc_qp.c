@@ -201,12 +201,15 @@ typedef char flatmpc_scan_block_check[SCAN_BLOCK == 16 ? 1 : -1]; /* most_violat
 void flatmpc_qp_prepare(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b) {
     int blk = 0;
     for (int g = 0; g < FLATMPC_ROW_GROUPS; ++g) {
+        flatmpc_real group_lo = INFINITY;
         for (int r0 = A->start[g]; r0 < A->start[g + 1]; r0 += SCAN_BLOCK, ++blk) {
             const int r1 = r0 + SCAN_BLOCK < A->start[g + 1] ? r0 + SCAN_BLOCK : A->start[g + 1];
             flatmpc_real lo = b[r0];
             for (int r = r0 + 1; r < r1; ++r) lo = b[r] < lo ? b[r] : lo;
             qp->block_min_b[blk] = lo;
+            group_lo = lo < group_lo ? lo : group_lo;
         }
+        qp->group_min_b[g] = group_lo;
     }
 }
 
@@ -215,7 +218,8 @@ void flatmpc_qp_prepare(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_rea
  * The rows of a group touch the same <= W entries z_g of z, so by Cauchy-Schwarz no row of a
  * block violates by more than ||z_g|| - min_block b: a block whose bound is below the current
  * worst (less the tolerance, which covers the rounding of the bound) cannot hold the answer and
- * is skipped unread. Exact; it leaves most V* stages unread (their inputs are well inside V*). */
+ * is skipped unread, and a group whose bound with its smallest b is below it, block by block in
+ * one test. Exact; it leaves most V* stages unread (their inputs are well inside V*). */
 static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b) {
     int p = -1, blk = 0;
     flatmpc_real worst = QP_VIOLATION_TOL;
@@ -228,6 +232,10 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
             norm2 += zg[k] * zg[k];
         }
         const flatmpc_real norm = flatmpc_sqrt(norm2);
+        if (norm - qp->group_min_b[g] < worst - QP_VIOLATION_TOL) { /* the group's blocks at once */
+            blk += (rows + SCAN_BLOCK - 1) / SCAN_BLOCK;
+            continue;
+        }
         for (int c0 = 0; c0 < rows; c0 += SCAN_BLOCK, ++blk) {
             if (norm - qp->block_min_b[blk] < worst - QP_VIOLATION_TOL) continue;
             const int c1 = c0 + SCAN_BLOCK < rows ? c0 + SCAN_BLOCK : rows;

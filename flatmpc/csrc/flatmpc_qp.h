@@ -70,6 +70,7 @@ typedef struct {
     flatmpc_real r[FLATMPC_NZ];               /* (q,)  scratch: R^{-1} d[0:q]                     */
     int active[FLATMPC_NZ];             /* (q,)  indices of the active constraints          */
     flatmpc_real block_min_b[FLATMPC_NC / FLATMPC_SCAN_BLOCK + FLATMPC_ROW_GROUPS]; /* min b per block */
+    flatmpc_real group_min_b[FLATMPC_ROW_GROUPS]; /* min b per row group                  */
     unsigned char is_active[FLATMPC_NC];/* (m,)  membership flags of the active set         */
     flatmpc_real objective;             /* 0.5 z' Hmu z = 0.5 ||J1' Hmu z||^2 of the current point */
     int q;                              /* number of active constraints                     */
