@@ -496,11 +496,12 @@ def _z_polygon_lines(polygons: tuple[Array, Array, Array, Array] | None) -> list
         ]
     CT, cols, order, edges = polygons
     return [
-        "/* the cold-start guess (codegen.z_polygons; left out by -DFLATMPC_NO_COLD_GUESS: 10 KB of\n"
-        " * flash): with the Z rows alone the QP projects 0 onto one polygon per row group of Z in\n"
-        " * y = C' x*_0, the polygon C' x~ + Q; C' (6, 6) row-major, the two coordinates of y of each\n"
-        " * group, its Z rows in counter-clockwise order and for each of them in that order the unit\n"
-        " * normal and offset of its edge of Q (n . y <= h) and the vertex where it meets the next */\n",
+        "/* the cold-start guess (codegen.z_polygons; left out by -DFLATMPC_NO_COLD_GUESS: 10 KB in\n"
+        " * double, 6 in float): with the Z rows alone the QP projects 0 onto one polygon per row\n"
+        " * group of Z in y = C' x*_0, the polygon C' x~ + Q; C' (6, 6) row-major, the two\n"
+        " * coordinates of y of each group, its Z rows in counter-clockwise order and for each of them\n"
+        " * in that order the unit normal and offset of its edge of Q (n . y <= h) and the vertex\n"
+        " * where it meets the next */\n",
         "#define FLATMPC_Z_POLYGONS 1\n",
         "#ifndef FLATMPC_NO_COLD_GUESS\n",
         _c_array("flatmpc_real", "flatmpc_Z_CT", CT),

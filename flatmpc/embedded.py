@@ -68,7 +68,7 @@ C_FLAGS = (
     "-Wdouble-promotion",
     "-DFLATMPC_SINGLE",
     "-DFLATMPC_NO_TIMER",
-    "-DFLATMPC_NO_COLD_GUESS",  # the cold-start guess's 9 KB would pass the 64 KiB of flash
+    "-DFLATMPC_NO_COLD_GUESS",  # the cold-start guess (6 KB in float) would pass the 64 KiB of flash
     "-DFLATMPC_COMPACT_SCAN",  # the row-by-row scan of most_violated: ~1 KB less code, same rows
     "-fno-math-errno",
     "-ffunction-sections",
