@@ -40,8 +40,8 @@
  * factorisation; if that point passes the KKT test it is the answer, otherwise the search
  * resumes from it at mu = 0. A cold start begins on the active set of the Z rows alone
  * (z_guess: the QP reduced to x*_0, one nearest point of a polygon per axis), which spares the
- * full QP the walk along the many facets of Z. Whatever path is taken, verify() checks the returned point
- * against the problem data before it is reported optimal.
+ * full QP the walk along the many facets of Z. Whatever path is taken, verify() checks the
+ * returned point against the problem data before it is reported optimal.
  */
 #include "flatmpc_backend.h"
 
