@@ -65,9 +65,10 @@ BASE_CFLAGS = ("-std=c99", "-O3", "-Wall", "-Werror", "-fPIC")
 # exact to the arbiter's 1e-6 (the bench, the 10,000-state test); callgrind, -march=native:
 # warm p99 202 k -> 166 k instructions, cold-random p99 837 k -> 708 k
 SOLVER_CFLAGS = ("-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-funroll-loops")
-# link-time optimisation across the solver's files (flatmpc_dot, flatmpc_row_dot and the scan
-# inlined where they are called; callgrind, the bench's states: warm p99 130.7 k -> 125.9 k
-# instructions); fat objects keep the static library linkable without -flto
+# link-time optimisation across the solver's core files (flatmpc_dot, flatmpc_row_dot and the
+# scan inlined where they are called; callgrind, the bench's states: warm p99 130.7 k -> 125.9 k
+# instructions), not CasADi's generated file (twice the build time, no gain); fat objects keep
+# the static library linkable without -flto
 LTO_CFLAGS = ("-flto=auto", "-ffat-lto-objects")
 # flatmpc_real (flatmpc_real.h): the C type and the extra flags of each precision
 PRECISIONS: dict[str, tuple[type[ctypes.c_double] | type[ctypes.c_float], tuple[str, ...]]] = {
@@ -624,7 +625,6 @@ def build(
     flags = [
         *BASE_CFLAGS,
         *SOLVER_CFLAGS,
-        *LTO_CFLAGS,
         *PRECISIONS[precision][1],
         *(["-march=native"] if native else []),
         *(f"-D{d}" for d in defines),
@@ -634,14 +634,15 @@ def build(
     try:
         for src in (*CORE_SOURCES, CASADI_FILE):
             obj = out / (Path(src).stem + suffix + ".o")
-            subprocess.check_call([cc, *flags, "-I", str(out), "-c", str(out / src), "-o", str(obj)])
+            lto = list(LTO_CFLAGS) if src in CORE_SOURCES else []
+            subprocess.check_call([cc, *flags, *lto, "-I", str(out), "-c", str(out / src), "-o", str(obj)])
             objects.append(str(obj))
         static, shared = out / static_name, out / shared_name
         static.unlink(missing_ok=True)
         subprocess.check_call(["ar", "rcs", str(static), *objects])
         # link into a temporary name and rename: a loaded old .so is never overwritten in place
         with tempfile.NamedTemporaryFile(dir=out, suffix=".so", delete=False) as tmp:
-            subprocess.check_call([cc, "-shared", *flags, "-o", tmp.name, *objects, "-lm"])
+            subprocess.check_call([cc, "-shared", *flags, *LTO_CFLAGS, "-o", tmp.name, *objects, "-lm"])
         Path(tmp.name).replace(shared)
     except (OSError, subprocess.CalledProcessError) as exc:
         raise CodegenError(f"building the C solver in {out} failed: {exc}") from exc

@@ -416,6 +416,28 @@ def test_z_polygons_are_the_polygons_of_z(qp: CondensedQCQP, design: TubeDesign)
         start += m
 
 
+def test_cold_guess_changes_no_answer_and_spares_steps(
+    qp: CondensedQCQP, solver: CompiledSolver, reference: ExactReference, design: TubeDesign, tmp_path: Path
+) -> None:
+    """The polygon guess is only a start: with it and without it (-DFLATMPC_NO_COLD_GUESS, the
+    path of a design whose Z rows are no polygons) the answers are the arbiter's, and the guess
+    spares most of the walk along Z's facets (measured: 141 active-set steps against 1155; the
+    guess's own rows, at most 6 a state, take none)."""
+    generate(qp, tmp_path, nominal=nominal_of(design, qp))
+    build(tmp_path, defines=("FLATMPC_NO_COLD_GUESS",))
+    plain = CompiledSolver(tmp_path, qp)
+    rhs, eps_f = design.V_star.b, design.eps_f
+    steps = {"guess": 0, "plain": 0}
+    for x in random_states(np.random.default_rng(33), 150):
+        ref = reference.solve(x, rhs, eps_f)
+        sol, without = solver.solve(x, rhs, eps_f, warm=False), plain.solve(x, rhs, eps_f, warm=False)
+        for answer in (sol, without):
+            assert disagreement(answer, ref) is None, f"x~ = {x.tolist()}: {disagreement(answer, ref)}"
+        steps["guess"] += sol.iterations
+        steps["plain"] += without.iterations
+    assert steps["guess"] < 0.25 * steps["plain"], steps
+
+
 def test_z_polygons_refuse_rows_that_are_not_edges(qp: CondensedQCQP) -> None:
     """A Z row that is no edge of its polygon (a copy of one moved outwards) leaves no polygon
     to walk: no cold guess, rather than a wrong one."""
