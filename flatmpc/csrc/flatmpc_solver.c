@@ -721,7 +721,8 @@ static int z_guess(const flatmpc_real *x_tilde, int *active) {
     for (int i = 0; i < NX; ++i) t[i] = flatmpc_dot(flatmpc_Z_CT + i * NX, x_tilde, NX);
     int q = 0;
     for (int g = 0; flatmpc_A_start[g] < FLATMPC_Z_ROWS; ++g) {
-        const int r0 = flatmpc_A_start[g], m = flatmpc_A_start[g + 1] - r0;
+        const int r0 = flatmpc_A_start[g]; /* its Z rows: a group may also hold later rows */
+        const int m = (flatmpc_A_start[g + 1] < FLATMPC_Z_ROWS ? flatmpc_A_start[g + 1] : FLATMPC_Z_ROWS) - r0;
         const flatmpc_real px = -t[flatmpc_Z_ycol[2 * g]], py = -t[flatmpc_Z_ycol[2 * g + 1]];
         const flatmpc_real *edge = flatmpc_Z_edge + 5 * r0; /* n_x, n_y, h, q_x, q_y, edge by edge */
         flatmpc_real best = INFINITY;
