@@ -371,6 +371,24 @@ def test_rank6_factor_is_a_factor_of_the_shifted_hessian(qp: CondensedQCQP, mu_o
     assert residual <= max(1e-12, 10.0 * np.max(np.abs(J_chol.T @ Hmu @ J_chol - np.eye(qp.n))))
 
 
+def _header_array(header: str, name: str) -> np.ndarray:
+    """The values of ``static const <type> name[len] = {...};`` in a generated header."""
+    body = header.split(f" {name}[", 1)[1].split("{", 1)[1].split("}", 1)[0]
+    return np.array([float(v) for v in body.replace("\n", " ").split(",")])
+
+
+def test_low_rank_terms_are_those_of_the_hessian(qp: CondensedQCQP, tmp_path: Path) -> None:
+    """The low-rank mode keeps only E1 = J1' L' and uses J J' = H^{-1} for the rest: the stored
+    M0 = H^{-1} L' (by columns) and S0 = L H^{-1} L' are those of H itself (a solve with H, not
+    the stored factor), so that M = M0 - J1 E1 and S = S0 - E1' E1 are J2 J2' L' and L J2 J2' L'."""
+    header = (generate(qp, tmp_path) / "flatmpc_data.h").read_text()
+    HinvLt = np.linalg.solve(qp.H, qp.L.T)
+    np.testing.assert_allclose(
+        _header_array(header, "flatmpc_L_M0").reshape(6, qp.n), HinvLt.T, rtol=1e-10, atol=1e-14
+    )
+    np.testing.assert_allclose(_header_array(header, "flatmpc_L_S0").reshape(6, 6), qp.L @ HinvLt, rtol=1e-10)
+
+
 def test_z_rows_reduce_to_the_initial_state(qp: CondensedQCQP) -> None:
     """The cold start's guess solves the QP of the Z rows alone in x*_0: its Hessian C C' is the
     cost minimised over the inputs (checked by minimising it directly) and g_i' y = a_i' x*_0."""

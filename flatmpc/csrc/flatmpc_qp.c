@@ -80,18 +80,21 @@ static void lowrank_rank1(flatmpc_qp *qp, int j, flatmpc_real sign) {
     qp->sm_updates += 1;
 }
 
-/* S, M from scratch on the current active set (K not refreshed) */
+/* S, M from scratch on the current active set (K not refreshed): M = J2 E2 = M0 - J1 E1 and
+ * S = E2' E2 = S0 - E1' E1 (J J' = H^{-1}, flatmpc_ellipsoid) */
 static void lowrank_sm(flatmpc_qp *qp) {
-    for (int a = 0; a < NX; ++a) { /* M[:, a] = sum_j E[j, a] J_j, summed in a local (registers) */
-        flatmpc_real m[NZ] = {FLATMPC_R(0.0)};
-        for (int j = qp->q; j < NZ; ++j) {
+    const flatmpc_ellipsoid *ell = qp->ell;
+    for (int a = 0; a < NX; ++a) { /* M[:, a], summed in a local (registers) */
+        flatmpc_real m[NZ];
+        memcpy(m, ell->M0 + a * NZ, sizeof(m));
+        for (int j = 0; j < qp->q; ++j) {
             const flatmpc_real *Jj = COL(qp->J, j), e = qp->E[j * NX + a];
-            for (int i = 0; i < NZ; ++i) m[i] += e * Jj[i];
+            for (int i = 0; i < NZ; ++i) m[i] -= e * Jj[i];
         }
         memcpy(qp->M + a * NZ, m, sizeof(m));
-        for (int c = a; c < NX; ++c) { /* S = E2' E2, symmetric */
-            flatmpc_real v = FLATMPC_R(0.0);
-            for (int j = qp->q; j < NZ; ++j) v += qp->E[j * NX + a] * qp->E[j * NX + c];
+        for (int c = a; c < NX; ++c) { /* symmetric */
+            flatmpc_real v = ell->S0[a * NX + c];
+            for (int j = 0; j < qp->q; ++j) v -= qp->E[j * NX + a] * qp->E[j * NX + c];
             qp->S[a * NX + c] = v;
             qp->S[c * NX + a] = v;
         }
@@ -105,21 +108,16 @@ static int lowrank_sm_stale(const flatmpc_qp *qp) {
     return qp->sm_updates < 0 || qp->sm_updates > FLATMPC_LOWRANK_REFRESH;
 }
 
-/* E <- J' L': row j of E is sum_i J[i, j] L[:, i], accumulated over the transposed L (six
- * contiguous products per term; NX dot products per column of J took 1.5 times the
- * instructions, 14.8 k against 9.9 k on the bench's states) */
-static void lowrank_ensure_e(flatmpc_qp *qp, const flatmpc_real *L) {
+/* E[j] <- L J_j (row j of E = J' L') */
+static void lowrank_e_row(flatmpc_qp *qp, int j) {
+    for (int k = 0; k < NX; ++k) qp->E[j * NX + k] = flatmpc_dot(qp->ell->L + k * NZ, COL(qp->J, j), NZ);
+}
+
+/* E1 = J1' L', the rows of E that are kept (add_constraint and drop_constraint then keep them) */
+static void lowrank_ensure_e(flatmpc_qp *qp, const flatmpc_ellipsoid *ell) {
     if (qp->e_valid) return;
-    flatmpc_real Lt[NZ][NX];
-    for (int k = 0; k < NX; ++k)
-        for (int i = 0; i < NZ; ++i) Lt[i][k] = L[k * NZ + i];
-    for (int j = 0; j < NZ; ++j) {
-        const flatmpc_real *Jj = COL(qp->J, j);
-        flatmpc_real e[NX] = {FLATMPC_R(0.0)};
-        for (int i = 0; i < NZ; ++i)
-            for (int k = 0; k < NX; ++k) e[k] += Jj[i] * Lt[i][k];
-        memcpy(qp->E + j * NX, e, sizeof(e));
-    }
+    qp->ell = ell;
+    for (int j = 0; j < qp->q; ++j) lowrank_e_row(qp, j);
     qp->e_valid = 1;
 }
 #endif
@@ -194,6 +192,19 @@ static void project(flatmpc_qp *qp, const flatmpc_rows *A, int i) {
         qp->d[j] = s;
     }
 }
+
+#ifdef FLATMPC_LOWRANK
+/* out[k] = a_i' M[:, k] (NX,) for the columns of M (n, NX), column k at k n */
+static void row_times_columns(const flatmpc_rows *A, int i, const flatmpc_real *M, flatmpc_real *out) {
+    const int g = A->group[i], r0 = A->start[g], rows = A->start[g + 1] - r0;
+    const flatmpc_real *val = A->val + (size_t)W * r0 + (i - r0);
+    for (int k = 0; k < NX; ++k) {
+        flatmpc_real s = FLATMPC_R(0.0);
+        for (int e = 0; e < W; ++e) s += val[e * rows] * M[k * NZ + A->col[g * W + e]];
+        out[k] = s;
+    }
+}
+#endif
 
 #define SCAN_BLOCK FLATMPC_SCAN_BLOCK
 typedef char flatmpc_scan_block_check[SCAN_BLOCK == 16 ? 1 : -1]; /* most_violated's maximum of 16 */
@@ -321,15 +332,6 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
             const flatmpc_real c = beta * v[j];
             for (int i = 0; i < NZ; ++i) Jj[i] -= c * w[i];
         }
-#ifdef FLATMPC_LOWRANK
-        if (qp->e_valid) { /* E[q:n] <- (I - beta v v') E[q:n], E = J' L' */
-            flatmpc_real t[NX] = {FLATMPC_R(0.0)};
-            for (int j = q; j < NZ; ++j)
-                for (int k = 0; k < NX; ++k) t[k] += v[j] * qp->E[j * NX + k];
-            for (int j = q; j < NZ; ++j)
-                for (int k = 0; k < NX; ++k) qp->E[j * NX + k] -= beta * v[j] * t[k];
-        }
-#endif
         d[q] = alpha;
         for (int j = q + 1; j < NZ; ++j) d[j] = FLATMPC_R(0.0);
     }
@@ -337,9 +339,6 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
         flatmpc_real *Jq = COL(qp->J, q);
         for (int i = 0; i < NZ; ++i) Jq[i] = -Jq[i];
         d[q] = -d[q];
-#ifdef FLATMPC_LOWRANK
-        for (int k = 0; k < NX; ++k) qp->E[q * NX + k] = -qp->E[q * NX + k];
-#endif
     }
     memcpy(COL(qp->R, q), d, sizeof(flatmpc_real) * (size_t)(q + 1));
     qp->active[q] = index;
@@ -347,6 +346,7 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
     qp->is_active[index] = 1;
     qp->q = q + 1;
 #ifdef FLATMPC_LOWRANK
+    if (qp->e_valid) lowrank_e_row(qp, q); /* the row joining E1 */
     if (qp->sm_updates >= 0) lowrank_rank1(qp, q, -FLATMPC_R(1.0));
 #endif
 }
@@ -511,9 +511,10 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
             flatmpc_real tail = tail0;
 #ifdef FLATMPC_LOWRANK
             if (qp->mu > FLATMPC_R(0.0)) { /* the low-rank step (flatmpc_qp.h) */
-                flatmpc_real lh[NX] = {FLATMPC_R(0.0)}, *dw = qp->dw;
-                for (int j = q; j < NZ; ++j)
-                    for (int k = 0; k < NX; ++k) lh[k] += qp->E[j * NX + k] * qp->d[j];
+                flatmpc_real lh[NX], *dw = qp->dw; /* E2' d2 = M0' a_p - E1' d1 */
+                row_times_columns(A, p, qp->ell->M0, lh);
+                for (int j = 0; j < q; ++j)
+                    for (int k = 0; k < NX; ++k) lh[k] -= qp->E[j * NX + k] * qp->d[j];
                 memcpy(dw, lh, sizeof(lh));
                 lowrank_solve(qp, dw);
                 for (int k = 0; k < NX; ++k) dw[k] = -dw[k];
@@ -621,8 +622,8 @@ flatmpc_qp_status flatmpc_qp_continue(flatmpc_qp *qp, const flatmpc_rows *A, con
 }
 
 #ifdef FLATMPC_LOWRANK
-void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu) {
-    if (mu > FLATMPC_R(0.0)) lowrank_ensure_e(qp, L);
+void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_ellipsoid *ell, flatmpc_real mu) {
+    if (mu > FLATMPC_R(0.0)) lowrank_ensure_e(qp, ell);
     qp->mu = mu;
     if (mu <= FLATMPC_R(0.0)) return;
     /* S and M do not depend on mu: kept by rank-1 terms since the last full computation */
@@ -630,9 +631,9 @@ void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu) {
     lowrank_refresh(qp);
 }
 
-void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatmpc_real *b, flatmpc_real *S,
+void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_ellipsoid *ell, const flatmpc_real *b, flatmpc_real *S,
                               flatmpc_real *c) {
-    lowrank_ensure_e(qp, L);
+    lowrank_ensure_e(qp, ell);
     const int q = qp->q;
     flatmpc_real wb[NZ];
     for (int i = 0; i < q; ++i) {

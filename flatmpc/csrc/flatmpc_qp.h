@@ -39,9 +39,20 @@ typedef enum {
  *     w = K^{-1} E1' wb,  z = J1 wb - J2 E2 w,  u = -R^{-1} (wb + E1 w),  L z = w / mu,
  * so a change of mu keeps the active set and its factor (no refactorisation, no re-adds).
  * S = E2' E2 and M = J2 E2 are computed at each change of mu and then follow each add or drop
- * by a rank-1 term (the row of E and column of J that leave or join the null space). */
+ * by a rank-1 term (the row of E and column of J that leave or join the null space); E2 itself
+ * is never formed (flatmpc_ellipsoid). */
 #if !defined(FLATMPC_SINGLE) && !defined(FLATMPC_NO_LOWRANK)
 #define FLATMPC_LOWRANK
+#endif
+
+#ifdef FLATMPC_LOWRANK
+/* The ellipsoid's data for low-rank mode: L (6, n) row-major, M0 = H^{-1} L' (n, 6) by columns
+ * (column k at k n) and S0 = L H^{-1} L' (6, 6) row-major. J J' = H^{-1} for every factor of H,
+ * so only the rows E1 = J1' L' of E are kept: E2' E2 = S0 - E1' E1, J2 E2 = M0 - J1 E1 and
+ * E2' J2' a = M0' a - E1' J1' a, q rows where E2 had n - q. */
+typedef struct {
+    const flatmpc_real *L, *M0, *S0;
+} flatmpc_ellipsoid;
 #endif
 
 /* A (m, n) with unit-norm rows, in G = FLATMPC_ROW_GROUPS groups of consecutive rows that
@@ -80,10 +91,11 @@ typedef struct {
                                            point is optimal); flatmpc_qp_continue starts there */
 #ifdef FLATMPC_LOWRANK
     flatmpc_real mu;                    /* low-rank mode when > 0 (see above)               */
-    int e_valid;                        /* E below belongs to the current J                 */
+    int e_valid;                        /* E's first q rows belong to the current J         */
+    const flatmpc_ellipsoid *ell;       /* the ellipsoid of E (set with it)                  */
     int k_stale;                        /* K below lags S (refreshed at its next use)       */
     int sm_updates;                     /* rank-1 terms in S, M since computed; -1: none yet */
-    flatmpc_real E[FLATMPC_NZ * FLATMPC_NX]; /* (n, 6) row-major: J' L'                      */
+    flatmpc_real E[FLATMPC_NZ * FLATMPC_NX]; /* (n, 6) row-major: J' L', rows 0:q kept (E1)   */
     flatmpc_real S[FLATMPC_NX * FLATMPC_NX]; /* E2' E2 (6, 6)                                 */
     flatmpc_real M[FLATMPC_NX * FLATMPC_NZ]; /* J2 E2 (n, 6) by columns (column k at k n)     */
     flatmpc_real K[FLATMPC_NX * FLATMPC_NX]; /* Cholesky factor (lower, row-major) of I/mu + S */
@@ -154,11 +166,11 @@ void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, 
 #ifdef FLATMPC_LOWRANK
 /* Switch to Hmu = H + mu L'L on the current active set (qp->J a factor of H; E computed
  * on first use after flatmpc_qp_start) and leave z, u as they are; mu = 0 leaves low-rank mode. */
-void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_real *L, flatmpc_real mu);
+void flatmpc_qp_set_mu(flatmpc_qp *qp, const flatmpc_ellipsoid *ell, flatmpc_real mu);
 
 /* The terms of the secular equation on the active set: S = E2' E2 (6, 6) row-major and
- * c = E1' R^{-T} b_W = L z at mu = 0, so that L z(mu) = (I + mu S)^{-1} c (L set by set_mu). */
-void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_real *L, const flatmpc_real *b, flatmpc_real *S,
+ * c = E1' R^{-T} b_W = L z at mu = 0, so that L z(mu) = (I + mu S)^{-1} c. */
+void flatmpc_qp_secular_terms(flatmpc_qp *qp, const flatmpc_ellipsoid *ell, const flatmpc_real *b, flatmpc_real *S,
                               flatmpc_real *c);
 
 /* The equality-constrained point on the active set at the current mu (no drops). */

@@ -117,6 +117,9 @@
 #endif
 
 static const flatmpc_rows A_ROWS = {flatmpc_A_start, flatmpc_A_col, flatmpc_A_val, flatmpc_A_group};
+#ifdef FLATMPC_LOWRANK
+static const flatmpc_ellipsoid ELLIPSOID = {flatmpc_L, flatmpc_L_M0, flatmpc_L_S0};
+#endif
 
 void flatmpc_init(flatmpc_workspace *ws) {
     memset(ws, 0, sizeof(*ws));
@@ -316,7 +319,7 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
         /* the factor and active set left by predict() at mu = 0 or, in low-rank mode, by the
          * last QP or move of the search: the factor of H, solved at mu through 6 x 6 systems */
 #ifdef FLATMPC_LOWRANK
-        flatmpc_qp_set_mu(qp, flatmpc_L, mu);
+        flatmpc_qp_set_mu(qp, &ELLIPSOID, mu);
 #endif
     } else if (mu == FLATMPC_R(0.0)) {
         use_offline_factor(qp);
@@ -500,7 +503,7 @@ static flatmpc_real secular_chol(const flatmpc_real S[NX][NX], const flatmpc_rea
 static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real *mu_next) {
     flatmpc_qp *qp = &ws->qp;
     flatmpc_real S[NX][NX], c[NX], dy;
-    flatmpc_qp_secular_terms(qp, flatmpc_L, ws->b, &S[0][0], c);
+    flatmpc_qp_secular_terms(qp, &ELLIPSOID, ws->b, &S[0][0], c);
     const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
     /* Newton from the QP's own mu (after the first QP of a search usually near the root): there
      * y(mu) > eps_f makes lo = mu (y(0) is larger still), else y(0) decides whether mu = 0 */
@@ -533,7 +536,7 @@ static int lowrank_step(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real 
         }
         if (!hi_known && y > eps_f && secular_chol(S, c, mu_max, &dy) > eps_f) return -1;
     }
-    flatmpc_qp_set_mu(qp, flatmpc_L, mu);
+    flatmpc_qp_set_mu(qp, &ELLIPSOID, mu);
     flatmpc_qp_equality(qp, ws->b);
     *mu_next = mu;
     return 0;
