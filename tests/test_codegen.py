@@ -377,11 +377,15 @@ def _header_array(header: str, name: str) -> np.ndarray:
     return np.array([float(v) for v in body.replace("\n", " ").split(",")])
 
 
-def test_low_rank_terms_are_those_of_the_hessian(qp: CondensedQCQP, tmp_path: Path) -> None:
-    """The low-rank mode keeps only E1 = J1' L' and uses J J' = H^{-1} for the rest: the stored
-    M0 = H^{-1} L' (by columns) and S0 = L H^{-1} L' are those of H itself (a solve with H, not
-    the stored factor), so that M = M0 - J1 E1 and S = S0 - E1' E1 are J2 J2' L' and L J2 J2' L'."""
+def test_range_space_terms_are_those_of_the_hessian(qp: CondensedQCQP, tmp_path: Path) -> None:
+    """The range-space and low-rank modes keep only J1 and E1 = J1' L' and use J J' = H^{-1} for
+    the rest: the stored H^{-1}, M0 = H^{-1} L' (by columns) and S0 = L H^{-1} L' are those of H
+    itself (an inverse and a solve with H, not the stored factor), so that J2 J2' a = H^{-1} a -
+    J1 J1' a, M = M0 - J1 E1 and S = S0 - E1' E1."""
     header = (generate(qp, tmp_path) / "flatmpc_data.h").read_text()
+    Hinv = _header_array(header, "flatmpc_Hinv").reshape(qp.n, qp.n)
+    np.testing.assert_array_equal(Hinv, Hinv.T)
+    np.testing.assert_allclose(Hinv @ qp.H, np.eye(qp.n), atol=1e-12)
     HinvLt = np.linalg.solve(qp.H, qp.L.T)
     np.testing.assert_allclose(
         _header_array(header, "flatmpc_L_M0").reshape(6, qp.n), HinvLt.T, rtol=1e-10, atol=1e-14

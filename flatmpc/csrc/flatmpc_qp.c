@@ -175,7 +175,9 @@ flatmpc_real flatmpc_max_violation(const flatmpc_rows *A, const flatmpc_real *b,
     return worst;
 }
 
-/* d <- J' a_i  (n,), a_i sparse: its W entries read once, then one short product per column */
+/* d <- J' a_i (n,), a_i sparse: its W entries read once, then one short product per column;
+ * qp->tail = ||J2' a_i||^2 and qp->full = ||J' a_i||^2. Range-space mode: d[0:q] = J1' a_i only,
+ * full = a_i' H^{-1} a_i and tail = full - ||d[0:q]||^2 (the row is kept for primal_direction) */
 static void project(flatmpc_qp *qp, const flatmpc_rows *A, int i) {
     const int g = A->group[i], r0 = A->start[g], rows = A->start[g + 1] - r0;
     const flatmpc_real *val = A->val + (size_t)W * r0 + (i - r0);
@@ -185,12 +187,35 @@ static void project(flatmpc_qp *qp, const flatmpc_rows *A, int i) {
         a[k] = val[k * rows];
         col[k] = A->col[g * W + k];
     }
+#ifdef FLATMPC_LOWRANK
+    if (qp->Hinv) {
+        const int q = qp->q;
+        flatmpc_real full = FLATMPC_R(0.0), head = FLATMPC_R(0.0);
+        for (int k = 0; k < W; ++k) {
+            qp->a_val[k] = a[k];
+            qp->a_col[k] = col[k];
+            for (int l = 0; l < W; ++l) full += a[k] * a[l] * qp->Hinv[col[k] * NZ + col[l]];
+        }
+        for (int j = 0; j < q; ++j) {
+            const flatmpc_real *Jj = COL(qp->J, j);
+            flatmpc_real s = FLATMPC_R(0.0);
+            for (int k = 0; k < W; ++k) s += a[k] * Jj[col[k]];
+            qp->d[j] = s;
+            head += s * s;
+        }
+        qp->full = full;
+        qp->tail = full - head;
+        return;
+    }
+#endif
     for (int j = 0; j < NZ; ++j) {
         const flatmpc_real *Jj = COL(qp->J, j);
         flatmpc_real s = FLATMPC_R(0.0);
         for (int k = 0; k < W; ++k) s += a[k] * Jj[col[k]];
         qp->d[j] = s;
     }
+    qp->tail = flatmpc_dot(qp->d + qp->q, qp->d + qp->q, NZ - qp->q);
+    qp->full = flatmpc_dot(qp->d, qp->d, NZ);
 }
 
 #ifdef FLATMPC_LOWRANK
@@ -289,14 +314,28 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
     return p;
 }
 
-/* h <- J2 d[q:n] = J2 J2' a (n,): minus the primal direction of the constraint in d */
+/* h <- J2 d[q:n] = J2 J2' a (n,): minus the primal direction of the constraint in d (range-space
+ * mode: H^{-1} a - J1 d[0:q]) */
 static void primal_direction(flatmpc_qp *qp) {
     flatmpc_real h[NZ] = {FLATMPC_R(0.0)}; /* local: no aliasing with J, kept in registers */
-    for (int j = qp->q; j < NZ; ++j) {
-        const flatmpc_real *Jj = COL(qp->J, j);
-        const flatmpc_real c = qp->d[j];
-        for (int i = 0; i < NZ; ++i) h[i] += c * Jj[i];
-    }
+#ifdef FLATMPC_LOWRANK
+    if (qp->Hinv) {
+        for (int k = 0; k < W; ++k) {
+            const flatmpc_real *Hk = qp->Hinv + (size_t)qp->a_col[k] * NZ, c = qp->a_val[k];
+            for (int i = 0; i < NZ; ++i) h[i] += c * Hk[i];
+        }
+        for (int j = 0; j < qp->q; ++j) {
+            const flatmpc_real *Jj = COL(qp->J, j);
+            const flatmpc_real c = qp->d[j];
+            for (int i = 0; i < NZ; ++i) h[i] -= c * Jj[i];
+        }
+    } else
+#endif
+        for (int j = qp->q; j < NZ; ++j) {
+            const flatmpc_real *Jj = COL(qp->J, j);
+            const flatmpc_real c = qp->d[j];
+            for (int i = 0; i < NZ; ++i) h[i] += c * Jj[i];
+        }
     memcpy(qp->h, h, sizeof(h));
 #ifdef FLATMPC_LOWRANK
     if (qp->mu > FLATMPC_R(0.0)) { /* ht = h + M dw = J2 d~2 */
@@ -309,13 +348,23 @@ static void primal_direction(flatmpc_qp *qp) {
 #endif
 }
 
-/* Append constraint `index` with d = J' a and h = J2 d[q:n] already computed: one Householder
- * reflection of J[:, q:n] maps d[q:n] to (alpha, 0, ..., 0), then R[:, q] = d[0:q+1] (with
- * R[q, q] > 0). With v = d[q:n] - alpha e_0 the reflection needs J[:, q:n] v = h - alpha J[:, q],
- * so the iteration's primal direction (h) saves its one (n, n - q) product. */
-static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
+/* The new column q of J and of R for the row in d, with h = J2 d[q:n] already computed: one
+ * Householder reflection of J[:, q:n] maps d[q:n] to (alpha, 0, ..., 0), then R[:, q] = d[0:q+1]
+ * (R[q, q] > 0). With v = d[q:n] - alpha e_0 the reflection needs J[:, q:n] v = h - alpha J[:, q],
+ * so the iteration's primal direction (h) saves its one (n, n - q) product. Range-space mode: the
+ * reflection's first column, J_q = h / ||J2' a||, R[q, q] = ||J2' a|| (J2 is not kept). */
+static void new_column(flatmpc_qp *qp) {
     flatmpc_real *d = qp->d;
     const int q = qp->q;
+#ifdef FLATMPC_LOWRANK
+    if (qp->Hinv) {
+        const flatmpc_real norm = flatmpc_sqrt(qp->tail), inv = FLATMPC_R(1.0) / norm;
+        flatmpc_real *Jq = COL(qp->J, q);
+        for (int i = 0; i < NZ; ++i) Jq[i] = inv * qp->h[i];
+        d[q] = norm;
+        return;
+    }
+#endif
     flatmpc_real tail2 = FLATMPC_R(0.0);
     for (int j = q + 1; j < NZ; ++j) tail2 += d[j] * d[j];
     if (tail2 > FLATMPC_R(0.0)) {
@@ -340,7 +389,13 @@ static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
         for (int i = 0; i < NZ; ++i) Jq[i] = -Jq[i];
         d[q] = -d[q];
     }
-    memcpy(COL(qp->R, q), d, sizeof(flatmpc_real) * (size_t)(q + 1));
+}
+
+/* Append constraint `index` (its row in d, h = J2 d[q:n] computed) with its multiplier */
+static void add_constraint(flatmpc_qp *qp, int index, flatmpc_real multiplier) {
+    const int q = qp->q;
+    new_column(qp);
+    memcpy(COL(qp->R, q), qp->d, sizeof(flatmpc_real) * (size_t)(q + 1));
     qp->active[q] = index;
     qp->u[q] = multiplier;
     qp->is_active[index] = 1;
@@ -476,8 +531,7 @@ void flatmpc_qp_start(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real 
     memset(qp->is_active, 0, sizeof(qp->is_active));
     for (int k = 0; k < n_warm && qp->q < NZ; ++k) {
         project(qp, A, warm[k]);
-        const flatmpc_real tail = flatmpc_dot(qp->d + qp->q, qp->d + qp->q, NZ - qp->q);
-        if (tail > QP_DEPENDENT_TOL * flatmpc_dot(qp->d, qp->d, NZ)) {
+        if (qp->tail > QP_DEPENDENT_TOL * qp->full) {
             primal_direction(qp);
             add_constraint(qp, warm[k], FLATMPC_R(0.0));
         }
@@ -506,8 +560,8 @@ static flatmpc_qp_status iterate(flatmpc_qp *qp, const flatmpc_rows *A, const fl
             if (++qp->iterations > max_iter) return FLATMPC_QP_ITERATION_LIMIT;
             project(qp, A, p);
             const int q = qp->q;
-            const flatmpc_real tail0 = flatmpc_dot(qp->d + q, qp->d + q, NZ - q); /* ||J2' a_p||^2 */
-            const int has_primal = tail0 > QP_DEPENDENT_TOL * flatmpc_dot(qp->d, qp->d, NZ);
+            const flatmpc_real tail0 = qp->tail; /* ||J2' a_p||^2 */
+            const int has_primal = tail0 > QP_DEPENDENT_TOL * qp->full;
             flatmpc_real tail = tail0;
 #ifdef FLATMPC_LOWRANK
             if (qp->mu > FLATMPC_R(0.0)) { /* the low-rank step (flatmpc_qp.h) */
@@ -574,15 +628,29 @@ void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, 
     const int q = qp->q;
     flatmpc_real E[FLATMPC_NX][FLATMPC_NZ]; /* E[r] = J' u_r for the rows u_r of U */
     memset(M, 0, sizeof(flatmpc_real) * (size_t)(NZ * k));
-    for (int j = 0; j < NZ; ++j) { /* column j of J read once for all k rows */
-        const flatmpc_real *Jj = COL(qp->J, j);
-        for (int r = 0; r < k; ++r) E[r][j] = flatmpc_dot(Jj, U + (size_t)r * NZ, NZ);
-        if (j < q) continue;
-        for (int r = 0; r < k; ++r) { /* M[r] = J2 (J2' u_r): contiguous axpys */
+#ifdef FLATMPC_LOWRANK
+    if (qp->Hinv) { /* range-space mode: E[r][0:q] = J1' u_r, M[r] = H^{-1} u_r - J1 E[r][0:q] */
+        for (int r = 0; r < k; ++r) {
+            const flatmpc_real *ur = U + (size_t)r * NZ;
             flatmpc_real *Mr = M + (size_t)r * NZ;
-            for (int i = 0; i < NZ; ++i) Mr[i] += E[r][j] * Jj[i];
+            for (int i = 0; i < NZ; ++i) Mr[i] = flatmpc_dot(qp->Hinv + (size_t)i * NZ, ur, NZ);
+            for (int j = 0; j < q; ++j) {
+                const flatmpc_real *Jj = COL(qp->J, j);
+                E[r][j] = flatmpc_dot(Jj, ur, NZ);
+                for (int i = 0; i < NZ; ++i) Mr[i] -= E[r][j] * Jj[i];
+            }
         }
-    }
+    } else
+#endif
+        for (int j = 0; j < NZ; ++j) { /* column j of J read once for all k rows */
+            const flatmpc_real *Jj = COL(qp->J, j);
+            for (int r = 0; r < k; ++r) E[r][j] = flatmpc_dot(Jj, U + (size_t)r * NZ, NZ);
+            if (j < q) continue;
+            for (int r = 0; r < k; ++r) { /* M[r] = J2 (J2' u_r): contiguous axpys */
+                flatmpc_real *Mr = M + (size_t)r * NZ;
+                for (int i = 0; i < NZ; ++i) Mr[i] += E[r][j] * Jj[i];
+            }
+        }
     for (int r = 0; r < k; ++r) { /* Mu[r] = R^{-1} (J1' u_r), column-oriented as solve_r */
         flatmpc_real *x = Mu + (size_t)r * NZ;
         memcpy(x, E[r], sizeof(flatmpc_real) * (size_t)q);

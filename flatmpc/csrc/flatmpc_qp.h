@@ -8,9 +8,15 @@
  * minimiser is z = 0 and the dual method starts there (cold) or from a given active set (warm).
  *
  * Factors (Goldfarb & Idnani 1983): with Hmu = Lc Lc' and the active normals N = [a_i'] (n, q),
- * (the caller puts any J with J' Hmu J = I in qp->J, e.g. Lc^{-T}, before a solve),
+ * (the caller puts any J with J' Hmu J = I in qp->J, e.g. Lc^{-T}, before a solve, qp->Hinv
+ * NULL in double builds; or it sets qp->Hinv: range-space mode, below),
  *     J = Lc^{-T} Q,   Lc^{-1} N = Q [R; 0],   so that  J' Hmu J = I  and  J1 R = Hmu^{-1} N.
  * J1 = J[:, 0:q] spans the active normals, J2 = J[:, q:n] their Hmu-orthogonal complement.
+ * Range-space mode (double builds, Hmu = H): with qp->Hinv = H^{-1} set instead of a J, only J1
+ * is formed, from J2 J2' = H^{-1} - J1 J1': for a row a with d1 = J1' a, ||J2' a||^2 =
+ * a' H^{-1} a - ||d1||^2, the primal direction J2 J2' a = H^{-1} a - J1 d1 and the column an add
+ * appends to J1 is that direction over ||J2' a|| (what the reflection of J2 would give), so a
+ * step costs O(n q) instead of O(n^2) and J2 is never stored (H's condition number is ~250).
  * The constraint rows are sparse (each touches one stage: 2 or 3 entries), scaled to unit
  * norm, and stored by groups that share their columns (flatmpc_rows).
  * Sizes are fixed at generation time by flatmpc_dims.h; nothing is allocated.
@@ -80,6 +86,13 @@ typedef struct {
     flatmpc_real h[FLATMPC_NZ];               /* (n,)  scratch: J2 J2' a_p                        */
     flatmpc_real r[FLATMPC_NZ];               /* (q,)  scratch: R^{-1} d[0:q]                     */
     int active[FLATMPC_NZ];             /* (q,)  indices of the active constraints          */
+    flatmpc_real tail;                  /* ||J2' a||^2 of the row in d (project)            */
+    flatmpc_real full;                  /* ||J' a||^2 = a' Hmu^{-1} a of that row           */
+#ifdef FLATMPC_LOWRANK
+    const flatmpc_real *Hinv;           /* range-space mode (above) when not NULL: H^{-1} (n, n) */
+    flatmpc_real a_val[FLATMPC_ROW_NNZ];/* the row in d (range-space mode): its values, columns */
+    int a_col[FLATMPC_ROW_NNZ];
+#endif
     flatmpc_real block_min_b[FLATMPC_NC / FLATMPC_SCAN_BLOCK + FLATMPC_ROW_GROUPS]; /* min b per block */
     flatmpc_real group_min_b[FLATMPC_ROW_GROUPS]; /* min b per row group                  */
     unsigned char is_active[FLATMPC_NC];/* (m,)  membership flags of the active set         */

@@ -270,8 +270,15 @@ static flatmpc_real dual_bound(flatmpc_workspace *ws, flatmpc_real mu) {
 }
 #endif
 
-/* qp->J <- J0, the offline factor of H */
-static void use_offline_factor(flatmpc_qp *qp) { memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0)); }
+/* the QP on H: range-space mode on the stored H^{-1} (flatmpc_qp.h), or qp->J <- J0, the
+ * offline factor of H */
+static void use_offline_factor(flatmpc_qp *qp) {
+#ifdef FLATMPC_LOWRANK
+    qp->Hinv = flatmpc_Hinv;
+#else
+    memcpy(qp->J, flatmpc_J0, sizeof(flatmpc_J0));
+#endif
+}
 
 /* Estimates (double builds; -DFLATMPC_NO_ESTIMATES leaves them out): the first
  * FLATMPC_ESTIMATE_QPS QPs of a search stop once no violation exceeds FLATMPC_ESTIMATE_TOL (m, m/s,
@@ -324,6 +331,9 @@ static flatmpc_qp_status solve_at(flatmpc_workspace *ws, flatmpc_real mu, flatmp
     } else if (mu == FLATMPC_R(0.0)) {
         use_offline_factor(qp);
     } else {
+#ifdef FLATMPC_LOWRANK
+        qp->Hinv = NULL; /* a factor of H + mu L'L: the null-space steps */
+#endif
         factor_at(qp->J, mu);
     }
     flatmpc_real tol = estimate ? FLATMPC_ESTIMATE_TOL : FLATMPC_QP_TOL;
@@ -560,7 +570,7 @@ static int status_of_qp(flatmpc_qp_status st) {
 static int predict(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *sol) {
     flatmpc_qp *qp = &ws->qp;
     flatmpc_real mu = FLATMPC_R(0.0);
-    use_offline_factor(qp); /* J0 even without warm rows: qp->J may hold a factor of H + mu L'L */
+    use_offline_factor(qp); /* even without warm rows: qp->J may hold a factor of H + mu L'L */
     flatmpc_qp_start(qp, &A_ROWS, ws->b, ws->search_active, ws->n_search_active, 0);
     ellipsoid_terms(ws, qp->z);
 #ifdef FLATMPC_LOWRANK
