@@ -235,6 +235,29 @@ def test_estimates_change_no_answer_and_shorten_the_hard_searches(
     assert steps["plain"] > 500 and steps["estimates"] < 0.85 * steps["plain"]  # measured: 666 vs 912
 
 
+def test_fallback_search_matches_the_arbiter(
+    qp: CondensedQCQP, reference: ExactReference, design: TubeDesign, tmp_path: Path
+) -> None:
+    """The search a failed low-rank QP falls back to (QPs on the factor of H + mu L'L, parametric
+    steps; at mu = 0 range-space steps and the sensitivity from H^{-1}), forced on every search
+    (-DFLATMPC_LEGACY_SEARCH): the arbiter's answers, cold and warm, with the ellipsoid active.
+    The parametric step only places the next mu, so a wrong sensitivity shows in the QP count
+    alone: 139 QPs on the cold pass (with the J1 term of the sensitivity halved: 152)."""
+    generate(qp, tmp_path, nominal=nominal_of(design, qp))
+    build(tmp_path, defines=("FLATMPC_LEGACY_SEARCH",))
+    solver = CompiledSolver(tmp_path, qp)
+    rng = np.random.default_rng(12)
+    states = rng.normal(size=(150, 6)) * rng.uniform(0.2, 1.5, size=(150, 1))  # as the bench's
+    qps = 0
+    for x in states:
+        solver.solve(x, design.V_star.b, design.eps_f, warm=False)
+        qps += solver.last_qp_solves
+    assert qps <= 146
+    for warm in (False, True):
+        counts = compare_on_states(solver, reference, design, states, warm)
+        assert counts["ellipsoid_active"] > 20 and counts["infeasible"] > 20, counts
+
+
 def test_estimates_cannot_mislead_the_search(
     qp: CondensedQCQP, reference: ExactReference, design: TubeDesign, tmp_path: Path
 ) -> None:

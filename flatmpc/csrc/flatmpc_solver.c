@@ -590,8 +590,8 @@ static int predict(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_solution *
  * the search (legacy). */
 static int search_mu(flatmpc_workspace *ws, flatmpc_real eps_f, flatmpc_real mu, int resume, int legacy,
                      flatmpc_solution *sol) {
-#ifndef FLATMPC_LOWRANK
-    legacy = 1;
+#if !defined(FLATMPC_LOWRANK) || defined(FLATMPC_LEGACY_SEARCH)
+    legacy = 1; /* -DFLATMPC_LEGACY_SEARCH: every search as the fallback's (a test of that path) */
 #endif
     const flatmpc_real mu_max = MU_MAX_FACTOR * FLATMPC_MU_SCALE;
     flatmpc_real lo = FLATMPC_R(0.0), hi = INFINITY; /* y(lo) > eps_f once lo_known; y(hi) < eps_f */
