@@ -232,7 +232,6 @@ static void row_times_columns(const flatmpc_rows *A, int i, const flatmpc_real *
 #endif
 
 #define SCAN_BLOCK FLATMPC_SCAN_BLOCK
-typedef char flatmpc_scan_block_check[SCAN_BLOCK == 16 ? 1 : -1]; /* most_violated's maximum of 16 */
 
 void flatmpc_qp_prepare(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_real *b) {
     int blk = 0;
@@ -287,21 +286,24 @@ static int most_violated(flatmpc_qp *qp, const flatmpc_rows *A, const flatmpc_re
 #else
             /* the block's violations first (a branch-free loop that vectorises), then, only if
              * one beats the current worst, the search for it among the inactive rows */
-            flatmpc_real sv[SCAN_BLOCK], top;
-            for (int r = c0; r < c1; ++r) {
-                flatmpc_real s = -b[r0 + r];
-                for (int k = 0; k < W; ++k) s += val[k * rows + r] * zg[k];
-                sv[r - c0] = s;
+            flatmpc_real sv[SCAN_BLOCK];
+            int beats = 0; /* an OR of the comparisons with the current worst (vectorises) */
+            if (c1 - c0 == SCAN_BLOCK) { /* a full block: a fixed trip count, no remainder */
+                for (int r = 0; r < SCAN_BLOCK; ++r) {
+                    flatmpc_real s = -b[r0 + c0 + r];
+                    for (int k = 0; k < W; ++k) s += val[k * rows + c0 + r] * zg[k];
+                    sv[r] = s;
+                    beats |= s > worst;
+                }
+            } else {
+                for (int r = c0; r < c1; ++r) {
+                    flatmpc_real s = -b[r0 + r];
+                    for (int k = 0; k < W; ++k) s += val[k * rows + r] * zg[k];
+                    sv[r - c0] = s;
+                    beats |= s > worst;
+                }
             }
-            if (c1 - c0 < SCAN_BLOCK)
-                for (int r = c1 - c0; r < SCAN_BLOCK; ++r) sv[r] = -INFINITY;
-            flatmpc_real m8[8], m4[4]; /* the block's maximum by elementwise maxima (vectorise) */
-            for (int r = 0; r < 8; ++r) m8[r] = sv[r] > sv[r + 8] ? sv[r] : sv[r + 8];
-            for (int r = 0; r < 4; ++r) m4[r] = m8[r] > m8[r + 4] ? m8[r] : m8[r + 4];
-            m4[0] = m4[0] > m4[2] ? m4[0] : m4[2];
-            m4[1] = m4[1] > m4[3] ? m4[1] : m4[3];
-            top = m4[0] > m4[1] ? m4[0] : m4[1];
-            if (!(top > worst)) continue;
+            if (!beats) continue;
             for (int r = c0; r < c1; ++r) {
                 if (sv[r - c0] > worst && !qp->is_active[r0 + r]) {
                     worst = sv[r - c0];
