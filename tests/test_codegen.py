@@ -29,6 +29,7 @@ from flatmpc.codegen import (
     z_polygons,
     z_rows_reduced,
 )
+from flatmpc.config import Config
 from flatmpc.errors import SolverUnavailableError
 from flatmpc.mpc import CondensedQCQP, MpcSolution, build_condensed
 from flatmpc.sets import Polytope
@@ -36,7 +37,7 @@ from flatmpc.solvers import resolve_library
 from flatmpc.solvers.arbiter import ExactReference
 from flatmpc.solvers.compiled import CompiledSolver, SolverInputError
 from flatmpc.status import SolveStatus, WarmStart
-from flatmpc.synthesis import TubeDesign
+from flatmpc.synthesis import TubeDesign, synthesize
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
@@ -233,6 +234,26 @@ def test_estimates_change_no_answer_and_shorten_the_hard_searches(
             steps["estimates"] += sol.iterations
             steps["plain"] += exact.iterations
     assert steps["plain"] > 500 and steps["estimates"] < 0.85 * steps["plain"]  # measured: 666 vs 912
+
+
+@pytest.mark.slow
+def test_ill_conditioned_design_stays_exact(config: Config, tmp_path: Path) -> None:
+    """The range-space steps lose accuracy with the condition of H (flatmpc_qp.h): on a design
+    with cond(H) = 5e6 (position weight 500, velocity 1, input 0.01, horizon 20: n = 66; the
+    paper's is 250) the answers are still the arbiter's, cold and warm (measured: first inputs
+    within 2e-10; the arbiter certifies about 92 % of these states)."""
+    tuning = dataclasses.replace(config.tuning, mu_p=500.0, mu_v=1.0, mu_r=0.01, horizon=20)
+    design = synthesize(dataclasses.replace(config, tuning=tuning))
+    qp = build_condensed(design)
+    eig = np.linalg.eigvalsh(qp.H)
+    assert eig[-1] / eig[0] > 1e6
+    generate(qp, tmp_path, nominal=nominal_of(design, qp))
+    build(tmp_path)
+    solver, reference = CompiledSolver(tmp_path, qp), ExactReference(qp, guess="clarabel")
+    states = random_states(np.random.default_rng(5), 150)
+    for warm in (False, True):
+        counts = compare_on_states(solver, reference, design, states, warm)
+        assert counts["optimal"] > 100, counts
 
 
 def test_fallback_search_matches_the_arbiter(
