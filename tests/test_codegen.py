@@ -263,17 +263,21 @@ def test_fallback_search_matches_the_arbiter(
     steps; at mu = 0 range-space steps and the sensitivity from H^{-1}), forced on every search
     (-DFLATMPC_LEGACY_SEARCH): the arbiter's answers, cold and warm, with the ellipsoid active.
     The parametric step only places the next mu, so a wrong sensitivity shows in the QP count
-    alone: 139 QPs on the cold pass (with the J1 term of the sensitivity halved: 152)."""
-    generate(qp, tmp_path, nominal=nominal_of(design, qp))
-    build(tmp_path, defines=("FLATMPC_LEGACY_SEARCH",))
-    solver = CompiledSolver(tmp_path, qp)
+    alone: it is checked against the same search with null-space steps throughout
+    (-DFLATMPC_NO_LOWRANK, the sensitivity from the full factor; 139 QPs each on the cold pass,
+    152 with the J1 term of the range-space sensitivity halved)."""
+    for name, define in (("fallback", "FLATMPC_LEGACY_SEARCH"), ("nullspace", "FLATMPC_NO_LOWRANK")):
+        generate(qp, tmp_path / name, nominal=nominal_of(design, qp))
+        build(tmp_path / name, defines=(define,))
+    solver, nullspace = CompiledSolver(tmp_path / "fallback", qp), CompiledSolver(tmp_path / "nullspace", qp)
     rng = np.random.default_rng(12)
     states = rng.normal(size=(150, 6)) * rng.uniform(0.2, 1.5, size=(150, 1))  # as the bench's
-    qps = 0
+    qps = {"fallback": 0, "nullspace": 0}
     for x in states:
-        solver.solve(x, design.V_star.b, design.eps_f, warm=False)
-        qps += solver.last_qp_solves
-    assert qps <= 146
+        for name, each in (("fallback", solver), ("nullspace", nullspace)):
+            each.solve(x, design.V_star.b, design.eps_f, warm=False)
+            qps[name] += each.last_qp_solves
+    assert qps["fallback"] <= 1.03 * qps["nullspace"], qps
     for warm in (False, True):
         counts = compare_on_states(solver, reference, design, states, warm)
         assert counts["ellipsoid_active"] > 20 and counts["infeasible"] > 20, counts

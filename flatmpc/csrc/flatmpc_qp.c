@@ -629,7 +629,6 @@ void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, 
                             flatmpc_real *S) {
     const int q = qp->q;
     flatmpc_real E[FLATMPC_NX][FLATMPC_NZ]; /* E[r] = J' u_r for the rows u_r of U */
-    memset(M, 0, sizeof(flatmpc_real) * (size_t)(NZ * k));
 #ifdef FLATMPC_LOWRANK
     if (qp->Hinv) { /* range-space mode: E[r][0:q] = J1' u_r, M[r] = H^{-1} u_r - J1 E[r][0:q] */
         for (int r = 0; r < k; ++r) {
@@ -644,6 +643,8 @@ void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, 
         }
     } else
 #endif
+    {
+        memset(M, 0, sizeof(flatmpc_real) * (size_t)(NZ * k));
         for (int j = 0; j < NZ; ++j) { /* column j of J read once for all k rows */
             const flatmpc_real *Jj = COL(qp->J, j);
             for (int r = 0; r < k; ++r) E[r][j] = flatmpc_dot(Jj, U + (size_t)r * NZ, NZ);
@@ -653,6 +654,7 @@ void flatmpc_qp_sensitivity(const flatmpc_qp *qp, const flatmpc_real *U, int k, 
                 for (int i = 0; i < NZ; ++i) Mr[i] += E[r][j] * Jj[i];
             }
         }
+    }
     for (int r = 0; r < k; ++r) { /* Mu[r] = R^{-1} (J1' u_r), column-oriented as solve_r */
         flatmpc_real *x = Mu + (size_t)r * NZ;
         memcpy(x, E[r], sizeof(flatmpc_real) * (size_t)q);

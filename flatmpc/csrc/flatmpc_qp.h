@@ -16,7 +16,8 @@
  * is formed, from J2 J2' = H^{-1} - J1 J1': for a row a with d1 = J1' a, ||J2' a||^2 =
  * a' H^{-1} a - ||d1||^2, the primal direction J2 J2' a = H^{-1} a - J1 d1 and the column an add
  * appends to J1 is that direction over ||J2' a|| (what the reflection of J2 would give), so a
- * step costs O(n q) instead of O(n^2) and J2 is never stored (H's condition number is ~250).
+ * step costs O(n q) instead of O(n^2) and J2 is never stored. Its accuracy falls with the condition
+ * of H (about 250 for the paper's design; tests/test_codegen.py checks one of 5e6).
  * The constraint rows are sparse (each touches one stage: 2 or 3 entries), scaled to unit
  * norm, and stored by groups that share their columns (flatmpc_rows).
  * Sizes are fixed at generation time by flatmpc_dims.h; nothing is allocated.
